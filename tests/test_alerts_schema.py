@@ -144,3 +144,64 @@ def test_alert_keys() -> None:
         with pytest.raises(AlertError) as exc:
             parse_alert_key(bad)
         assert exc.value.reason == "bad_key" and bad in str(exc.value)
+
+
+@pytest.mark.parametrize(
+    ("stage", "revises"),
+    [("early", None), ("final", None), ("final", "e" * 32), ("withdrawn", "e" * 32)],
+)
+def test_round_trip_of_each_stage(stage: str, revises: str | None) -> None:
+    a = sample(stage=stage, revises=revises)
+    d = json.loads(a.to_json())
+    assert d["version"] == 2
+    assert d["stage"] == stage
+    assert ("revises" in d) == (revises is not None)
+    b = parse_alert(a.to_json())
+    assert b == a
+    assert (b.stage, b.revises) == (stage, revises)
+    assert b.extra == {}
+
+
+def test_a_version_1_message_without_stage_is_final() -> None:
+    d = json.loads(sample().to_json())
+    d["version"] = 1
+    del d["stage"]
+    a = parse_alert(json.dumps(d).encode())
+    assert (a.version, a.stage, a.revises) == (1, "final", None)
+    # Written back out it says what it is.
+    assert json.loads(a.to_json())["stage"] == "final"
+
+
+@pytest.mark.parametrize(
+    ("change", "reason", "field"),
+    [
+        ({"stage": "tentative"}, "bad_field", "stage"),
+        ({"stage": None}, "bad_field", "stage"),
+        ({"stage": 1}, "bad_field", "stage"),
+        ({"revises": ""}, "bad_field", "revises"),
+        ({"revises": 17}, "bad_field", "revises"),
+        ({"revises": "x" * 129}, "bad_field", "revises"),
+        ({"stage": "early", "revises": "e" * 32}, "bad_field", "early"),
+        ({"stage": "withdrawn"}, "missing_field", "revises"),
+        ({"stage": "withdrawn", "revises": None}, "missing_field", "revises"),
+        ({"stage": "final", "revises": "SELF"}, "bad_field", "own id"),
+        ({"stage": "withdrawn", "revises": "SELF"}, "bad_field", "own id"),
+    ],
+)
+def test_lifecycle_fields_are_checked(change: dict[str, object], reason: str, field: str) -> None:
+    d = json.loads(sample().to_json())
+    for k, v in change.items():
+        d[k] = d["id"] if v == "SELF" else v
+    with pytest.raises(AlertError) as exc:
+        parse_alert(json.dumps(d).encode())
+    assert exc.value.reason == reason
+    assert field in str(exc.value)
+
+
+def test_edge_refuses_to_build_an_inconsistent_lifecycle() -> None:
+    with pytest.raises(AlertError, match="withdrawn"):
+        sample(stage="withdrawn")
+    with pytest.raises(AlertError, match="early"):
+        sample(stage="early", revises="e" * 32)
+    with pytest.raises(AlertError, match="own id"):
+        sample(stage="final", alert_id="a" * 32, revises="a" * 32)

@@ -7,6 +7,11 @@ malformed, with an :class:`AlertError` naming the field and the reason.
 
 Units: times are integer nanoseconds since the Unix epoch (UTC), positions metres, speeds m/s,
 the excerpt is acceleration in m/s^2 sampled at ``fs_hz``.
+
+Version 2 adds an alert's lifecycle (docs/alerts.md): ``stage`` is one of :data:`STAGES` and is
+always written; ``revises`` (the id of the early alert a concluding alert concludes) is written
+when set. A message without ``stage`` (every version-1 sender) is a ``"final"`` alert that
+revises nothing, which is what every alert meant before version 2.
 """
 
 from __future__ import annotations
@@ -20,8 +25,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 SCHEMA = "railfbg.alert"
-VERSION = 1
+VERSION = 2
 KINDS = ("crack", "break")
+# "early": a large impact's first milliseconds look like ``kind``; a concluding alert follows.
+# "final": the full classification (``revises`` = the early alert's id, or None if none was sent).
+# "withdrawn": the early alert ``revises`` names was not a defect after all.
+STAGES = ("early", "final", "withdrawn")
 SIDES = ("left", "right")
 
 # A sample larger than this is refused before it is parsed: an excerpt of MAX_EXCERPT float64 in
@@ -103,7 +112,9 @@ class Alert:
     """One detected defect, as published by the edge and stored by the wayside.
 
     ``id`` is unique per alert (a UUID4 hex by default) and is what makes re-sending safe: the
-    collector stores an id once however many times it arrives.
+    collector stores an id once however many times it arrives. ``stage`` and ``revises`` are the
+    lifecycle of version 2: an ``"early"`` alert is concluded by exactly one later alert (a new
+    id, stage ``"final"`` or ``"withdrawn"``) whose ``revises`` is the early alert's id.
     """
 
     id: str
@@ -120,6 +131,8 @@ class Alert:
     excerpt: Excerpt
     version: int = VERSION
     extra: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+    stage: str = "final"
+    revises: str | None = None
 
     @staticmethod
     def new(
@@ -138,6 +151,8 @@ class Alert:
         lon_deg: float | None = None,
         excerpt: Excerpt | None = None,
         alert_id: str | None = None,
+        stage: str = "final",
+        revises: str | None = None,
     ) -> Alert:
         """Build and validate an alert; ``detected_ns`` defaults to now (UTC ns)."""
         alert = Alert(
@@ -153,6 +168,8 @@ class Alert:
             model_version=model_version,
             threshold_version=threshold_version,
             excerpt=excerpt or Excerpt(fs_hz=1000.0, t0_ns=0),
+            stage=stage,
+            revises=revises,
         )
         # Validate by the same code the collector runs, so the edge never queues what the
         # wayside would refuse.
@@ -190,8 +207,11 @@ class Alert:
                     "t0_ns": self.excerpt.t0_ns,
                     "samples": list(self.excerpt.samples),
                 },
+                "stage": self.stage,
             }
         )
+        if self.revises is not None:
+            d["revises"] = self.revises
         return d
 
     def to_json(self) -> bytes:
@@ -227,6 +247,26 @@ def _integer(d: dict[str, Any], name: str, where: str = "") -> int:
     if isinstance(v, bool) or not isinstance(v, int):
         raise AlertError("bad_field", f"{where}{name} must be an integer, got {v!r}")
     return v
+
+
+def _lifecycle(d: dict[str, Any], alert_id: str) -> tuple[str, str | None]:
+    """``stage`` and ``revises`` of a decoded alert, checked against each other and the id."""
+    stage = d.get("stage", "final")  # absent = a version-1 sender = an ordinary final alert
+    if not isinstance(stage, str) or stage not in STAGES:
+        raise AlertError("bad_field", f"stage must be one of {STAGES}, got {stage!r}")
+    revises = d.get("revises")
+    if revises is not None:
+        if not isinstance(revises, str) or not revises or len(revises) > MAX_TEXT:
+            raise AlertError(
+                "bad_field", f"revises must be a non-empty string of <= {MAX_TEXT} chars"
+            )
+        if revises == alert_id:
+            raise AlertError("bad_field", f"revises {revises!r} is the alert's own id")
+    if stage == "early" and revises is not None:
+        raise AlertError("bad_field", f"revises must be absent on an early alert, got {revises!r}")
+    if stage == "withdrawn" and revises is None:
+        raise AlertError("missing_field", "revises is required on a withdrawn alert")
+    return stage, revises
 
 
 def alert_from_dict(d: Any) -> Alert:
@@ -283,6 +323,7 @@ def alert_from_dict(d: Any) -> Alert:
     for i, s in enumerate(samples):
         if isinstance(s, bool) or not isinstance(s, (int, float)) or not math.isfinite(s):
             raise AlertError("bad_field", f"excerpt.samples[{i}] must be a finite number")
+    stage, revises = _lifecycle(d, alert_id)
     known = {
         "schema",
         "version",
@@ -298,6 +339,8 @@ def alert_from_dict(d: Any) -> Alert:
         "model_version",
         "threshold_version",
         "excerpt",
+        "stage",
+        "revises",
     }
     return Alert(
         id=alert_id,
@@ -314,6 +357,8 @@ def alert_from_dict(d: Any) -> Alert:
         excerpt=Excerpt(fs, t0, tuple(float(s) for s in samples)),
         version=version,
         extra={k: v for k, v in d.items() if k not in known},
+        stage=stage,
+        revises=revises,
     )
 
 
