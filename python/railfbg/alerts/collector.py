@@ -11,6 +11,11 @@ What is rejected and why (the reason tags, counted in :class:`CollectorStats` an
 fleet/vehicle/side differ from its key), ``unknown_vehicle`` / ``bad_signature`` (when a key file
 is configured), ``not_put`` (a delete on an alert key), ``overload`` (queue full; not acked, so
 the edge sends it again).
+
+Early alerts and their conclusions (schema version 2) are stored like any other alert, each id
+once; the history queryable replies each alert with ``revised_by`` (the id of the alert that
+concludes it, or null), and sites are built from the alerts that stand
+(``HistoryFilter(current=True)``), whichever of the pair arrived first.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ import sys
 import threading
 from collections import Counter
 from collections.abc import Iterable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, cast
 
@@ -246,20 +251,23 @@ class Collector:
         self.stats.queries += 1
         try:
             flt = self._filter(query, HISTORY_PREFIX)
-            alerts = self.store.query(flt)
+            rows = self.store.history(flt)
         except (ValueError, OSError) as exc:
             self.stats.query_errors += 1
             query.reply_err(f"{query.selector}: {exc}")
             return
-        for a in alerts:
+        for h in rows:
+            a = h.alert
             key = f"{HISTORY_PREFIX}/{a.fleet}/{a.vehicle}/{a.side}/{a.id}"
             if zenoh.KeyExpr(key).intersects(query.key_expr):
-                query.reply(key, a.to_json())
+                query.reply(key, h.to_json())
 
     def _on_sites(self, query: zenoh.Query) -> None:
         self.stats.queries += 1
         try:
-            flt = self._filter(query, SITES_PREFIX)
+            # The store knows what concludes what even when the filter leaves the conclusion
+            # out (kind=break would drop the crack that concluded an early break).
+            flt = replace(self._filter(query, SITES_PREFIX), current=True)
             sites = group_sites(self.store.query(flt), radius_m=self.config.site_radius_m)
         except (ValueError, OSError) as exc:
             self.stats.query_errors += 1

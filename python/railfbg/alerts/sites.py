@@ -10,18 +10,60 @@ A *pass* is one vehicle going over the site: its alerts there separated by less 
 the same defect within seconds). A site is *confirmed* when at least ``confirm_vehicles``
 distinct vehicles saw it, since one vehicle's repeated alerts may be its own fault (a flat
 wheel) rather than the rail's.
+
+Sites are built from the alerts that *stand* (:func:`standing`): an early alert that has been
+concluded is replaced by its conclusion, a withdrawn conclusion and the early alert it revises add
+nothing, and an early alert whose conclusion has not arrived yet counts, so that nothing is missed
+while the conclusion is in flight. The rule looks only at the alerts given, whatever order they
+came in; :class:`~railfbg.alerts.store.AlertStore` applies the same rule in SQL
+(``HistoryFilter(current=True)``), which is what to use when the alerts given are a filtered part
+of the store.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 from railfbg.alerts.schema import Alert
 
 EARTH_RADIUS_M = 6_371_008.8
+
+
+def conclusions(alerts: Iterable[Alert]) -> dict[str, str]:
+    """Map the id of each of ``alerts`` that another of them concludes to that one's id.
+
+    A conclusion counts only for an alert of its own fleet and vehicle (one car cannot withdraw
+    another's alert). Should a sender ever conclude one alert twice, the earliest conclusion
+    (by detection time, then id) is the one, so the answer does not depend on arrival order.
+    This is the store's ``revised_by`` (:meth:`~railfbg.alerts.store.AlertStore.history`).
+    """
+    items = list(alerts)
+    present = {(a.fleet, a.vehicle, a.id) for a in items}
+    best: dict[tuple[str, str, str], Alert] = {}
+    for a in items:
+        if a.revises is None:
+            continue
+        k = (a.fleet, a.vehicle, a.revises)
+        if k not in present:
+            continue
+        held = best.get(k)
+        if held is None or (a.detected_ns, a.id) < (held.detected_ns, held.id):
+            best[k] = a
+    return {revised: a.id for (_, _, revised), a in best.items()}
+
+
+def standing(alerts: Sequence[Alert]) -> list[Alert]:
+    """The alerts that stand now: not concluded by another of ``alerts`` and not withdrawn."""
+    revised: set[tuple[str, str, str]] = set()
+    for a in alerts:
+        if a.revises is not None:
+            revised.add((a.fleet, a.vehicle, a.revises))
+    return [
+        a for a in alerts if a.stage != "withdrawn" and (a.fleet, a.vehicle, a.id) not in revised
+    ]
 
 
 def distance_m(a: Alert, b_odometer_m: float, b_lat: float | None, b_lon: float | None) -> float:
@@ -89,11 +131,13 @@ def group_sites(
     pass_gap_s: float = 60.0,
     confirm_vehicles: int = 2,
 ) -> list[Site]:
-    """Group alerts into sites: each alert joins the nearest site whose centre is within
-    ``radius_m`` (alerts taken in detection order, so the result does not depend on the order
-    they were stored in), else starts a new one. Sites are returned by position."""
+    """Group the alerts that stand (:func:`standing`) into sites: each alert joins the nearest
+    site whose centre is within ``radius_m`` (alerts taken in detection order, so the result does
+    not depend on the order they were stored in), else starts a new one. Sites are returned by
+    position."""
     if radius_m <= 0:
         raise ValueError(f"site radius must be > 0 m, got {radius_m}")
+    alerts = standing(list(alerts))
     accs: list[_Acc] = []
     # Grid indexes so that each alert looks only at sites that can be within radius_m: all
     # sites by odometer cell (odometer distance), sites with lat/lon also by latitude band

@@ -2,6 +2,13 @@
 
 The collector acknowledges an alert only after the transaction holding it has committed with
 ``synchronous=FULL`` (WAL), so an acked alert survives the server's power cut too.
+
+Lifecycle (schema version 2, docs/alerts.md): ``stage`` and ``revises`` are columns of their
+own. Which alert concludes which (``revised_by``) is not stored but found when read, from the
+``revises`` index: so it is the same whichever of an early alert and its conclusion arrived
+first, and nothing has to be updated when the second one does. A file made before version 2 is
+migrated in place when opened for writing (its rows are final alerts); read-only, it is read
+as it is.
 """
 
 from __future__ import annotations
@@ -15,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from railfbg.alerts.schema import KINDS, Alert, alert_from_dict
+from railfbg.alerts.schema import KINDS, STAGES, Alert, alert_from_dict
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS alerts (
@@ -33,7 +40,9 @@ CREATE TABLE IF NOT EXISTS alerts (
     model_version TEXT NOT NULL,
     threshold_version TEXT NOT NULL,
     received_ns INTEGER NOT NULL,
-    payload TEXT NOT NULL
+    payload TEXT NOT NULL,
+    stage TEXT NOT NULL DEFAULT 'final',
+    revises TEXT
 );
 CREATE INDEX IF NOT EXISTS alerts_vehicle_time ON alerts (vehicle, detected_ns);
 CREATE INDEX IF NOT EXISTS alerts_time ON alerts (detected_ns);
@@ -47,6 +56,19 @@ CREATE TABLE IF NOT EXISTS rejected (
     size INTEGER NOT NULL
 );
 """
+# Added by schema version 2; a file made before it gets them by ALTER TABLE (see _migrate).
+_LIFECYCLE_COLUMNS = {"stage": "TEXT NOT NULL DEFAULT 'final'", "revises": "TEXT"}
+_LIFECYCLE_INDEX = "CREATE INDEX IF NOT EXISTS alerts_revises ON alerts (revises)"
+_COLUMNS = (
+    "id, fleet, vehicle, side, kind, score, detected_ns, odometer_m, lat_deg, lon_deg, "
+    "speed_mps, model_version, threshold_version, received_ns, payload, stage, revises"
+)
+# The alert (of the same fleet and vehicle: one car cannot conclude another's) concluding the
+# row ``a``; the earliest if a sender ever sent two, so the answer does not depend on arrival.
+_REVISED_BY = (
+    "(SELECT c.id FROM alerts AS c WHERE c.revises = a.id AND c.fleet = a.fleet "
+    "AND c.vehicle = a.vehicle ORDER BY c.detected_ns, c.id LIMIT 1)"
+)
 
 # Only the latest rejections are kept in detail (counts by reason are kept forever in memory and
 # in the stats); a flood of garbage must not fill the server's disk.
@@ -65,11 +87,28 @@ class HistoryFilter:
     from_m: float | None = None
     to_m: float | None = None
     limit: int = 10_000
+    stage: str | None = None
+    current: bool = False
 
     @staticmethod
     def from_params(params: Mapping[str, str]) -> HistoryFilter:
-        """Parse selector parameters (``vehicle=..;kind=..;since_ns=..``); ValueError names one."""
-        known = {"fleet", "vehicle", "kind", "since_ns", "until_ns", "from_m", "to_m", "limit"}
+        """Parse selector parameters (``vehicle=..;kind=..;since_ns=..``); ValueError names one.
+
+        ``stage`` is one of :data:`~railfbg.alerts.schema.STAGES`; ``current`` is true/false
+        (also 1/0, yes/no): only the alerts that stand now, neither concluded nor withdrawn.
+        """
+        known = {
+            "fleet",
+            "vehicle",
+            "kind",
+            "since_ns",
+            "until_ns",
+            "from_m",
+            "to_m",
+            "limit",
+            "stage",
+            "current",
+        }
         for k in params:
             if k not in known and not k.startswith("_"):
                 raise ValueError(f"unknown history parameter {k!r} (known: {sorted(known)})")
@@ -86,6 +125,12 @@ class HistoryFilter:
         kind = params.get("kind") or None
         if kind is not None and kind not in KINDS:
             raise ValueError(f"history parameter kind={kind!r} is not one of {KINDS}")
+        stage = params.get("stage") or None
+        if stage is not None and stage not in STAGES:
+            raise ValueError(f"history parameter stage={stage!r} is not one of {STAGES}")
+        current_text = (params.get("current") or "false").lower()
+        if current_text not in ("true", "1", "yes", "false", "0", "no"):
+            raise ValueError(f"history parameter current={current_text!r} must be true or false")
         return HistoryFilter(
             fleet=params.get("fleet") or None,
             vehicle=params.get("vehicle") or None,
@@ -95,12 +140,26 @@ class HistoryFilter:
             from_m=num("from_m", float),
             to_m=num("to_m", float),
             limit=num("limit", int) or 10_000,
+            stage=stage,
+            current=current_text in ("true", "1", "yes"),
         )
 
-    def where(self) -> tuple[str, list[Any]]:
-        """SQL WHERE clause and its arguments."""
+    def where(self, lifecycle: bool = True) -> tuple[str, list[Any]]:
+        """SQL WHERE clause and its arguments, over ``alerts AS a``.
+
+        ``lifecycle`` False: the table has no stage/revises columns (a file from before schema
+        version 2 opened read-only), so every row is a final alert that nothing revises.
+        """
         clauses: list[str] = []
         args: list[Any] = []
+        if self.stage is not None:
+            clauses.append("a.stage = ?" if lifecycle else "'final' = ?")
+            args.append(self.stage)
+        if self.current and lifecycle:
+            clauses.append(
+                "a.stage != 'withdrawn' AND NOT EXISTS (SELECT 1 FROM alerts AS c "
+                "WHERE c.revises = a.id AND c.fleet = a.fleet AND c.vehicle = a.vehicle)"
+            )
         for col, op, val in (
             ("fleet", "=", self.fleet),
             ("vehicle", "=", self.vehicle),
@@ -111,9 +170,37 @@ class HistoryFilter:
             ("odometer_m", "<=", self.to_m),
         ):
             if val is not None:
-                clauses.append(f"{col} {op} ?")
+                clauses.append(f"a.{col} {op} ?")
                 args.append(val)
         return (" WHERE " + " AND ".join(clauses)) if clauses else "", args
+
+
+@dataclass(frozen=True)
+class StoredAlert:
+    """A history row: the alert as stored and ``revised_by``, the id of the alert concluding it
+    (None while nothing does)."""
+
+    alert: Alert
+    revised_by: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The alert's wire form plus ``revised_by`` (a reader of alerts ignores the extra field)."""
+        d = self.alert.to_dict()
+        d["revised_by"] = self.revised_by
+        return d
+
+    def to_json(self) -> bytes:
+        """UTF-8 JSON bytes, compact: what the collector's history queryable replies."""
+        return json.dumps(self.to_dict(), separators=(",", ":"), allow_nan=False).encode()
+
+
+def _migrate(db: sqlite3.Connection) -> None:
+    """Add the version-2 columns to a table made before them (rows keep stage 'final')."""
+    have = {str(r[1]) for r in db.execute("PRAGMA table_info(alerts)")}
+    for name, decl in _LIFECYCLE_COLUMNS.items():
+        if name not in have:
+            db.execute(f"ALTER TABLE alerts ADD COLUMN {name} {decl}")
+    db.execute(_LIFECYCLE_INDEX)
 
 
 class AlertStore:
@@ -135,8 +222,12 @@ class AlertStore:
                 self._db.execute("PRAGMA journal_mode=WAL")
                 self._db.execute("PRAGMA synchronous=FULL")
                 self._db.executescript(_SCHEMA)
+                _migrate(self._db)
+            cols = {str(r[1]) for r in self._db.execute("PRAGMA table_info(alerts)")}
         except sqlite3.Error as exc:
             raise OSError(f"alert database {self.path}: {exc}") from None
+        # False only for a pre-version-2 file opened read-only (nothing in it revises anything).
+        self._lifecycle = set(_LIFECYCLE_COLUMNS) <= cols
         self._db.execute("PRAGMA busy_timeout=5000")
         self._lock = threading.Lock()
 
@@ -161,8 +252,8 @@ class AlertStore:
             try:
                 for a in alerts:
                     cur = self._db.execute(
-                        "INSERT OR IGNORE INTO alerts VALUES "
-                        "(?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                        f"INSERT OR IGNORE INTO alerts ({_COLUMNS}) VALUES "
+                        "(?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                         (
                             a.id,
                             a.fleet,
@@ -179,6 +270,8 @@ class AlertStore:
                             a.threshold_version,
                             now,
                             a.to_json().decode(),
+                            a.stage,
+                            a.revises,
                         ),
                     )
                     fresh.append(cur.rowcount == 1)
@@ -201,13 +294,19 @@ class AlertStore:
 
     def query(self, flt: HistoryFilter) -> list[Alert]:
         """Stored alerts matching ``flt``, oldest detection first."""
-        where, args = flt.where()
+        return [h.alert for h in self.history(flt)]
+
+    def history(self, flt: HistoryFilter) -> list[StoredAlert]:
+        """Stored alerts matching ``flt`` with what concludes each, oldest detection first."""
+        where, args = flt.where(self._lifecycle)
+        revised_by = _REVISED_BY if self._lifecycle else "NULL"
         with self._lock:
             rows = self._db.execute(
-                f"SELECT payload FROM alerts{where} ORDER BY detected_ns, id LIMIT ?",
+                f"SELECT a.payload, {revised_by} FROM alerts AS a{where} "
+                "ORDER BY a.detected_ns, a.id LIMIT ?",
                 [*args, flt.limit],
             ).fetchall()
-        return [alert_from_dict(json.loads(p)) for (p,) in rows]
+        return [StoredAlert(alert_from_dict(json.loads(p)), by) for p, by in rows]
 
     def ids(self) -> list[str]:
         """All stored ids."""

@@ -1,0 +1,263 @@
+"""Early alerts and their conclusions at the wayside: store, history rows, sites, migration.
+
+Real SQLite files on disk; the same pairs are stored in both arrival orders and must give the
+same answers.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from pathlib import Path
+
+import pytest
+
+from railfbg.alerts import Alert, AlertStore, HistoryFilter, group_sites
+from railfbg.alerts.sites import conclusions, standing
+
+S = 1_000_000_000
+T0 = 1_765_000_000 * S
+
+
+def alert(
+    alert_id: str,
+    t_s: float,
+    *,
+    stage: str = "final",
+    revises: str | None = None,
+    kind: str = "break",
+    vehicle: str = "v1",
+    odo: float = 1000.0,
+    score: float = 0.9,
+) -> Alert:
+    return Alert.new(
+        fleet="f1",
+        vehicle=vehicle,
+        side="left",
+        kind=kind,
+        score=score,
+        odometer_m=odo,
+        speed_mps=20.0,
+        model_version="m",
+        threshold_version="t",
+        detected_ns=int(T0 + t_s * S),
+        alert_id=alert_id,
+        stage=stage,
+        revises=revises,
+    )
+
+
+def revised_by(store: AlertStore, flt: HistoryFilter | None = None) -> dict[str, str | None]:
+    return {h.alert.id: h.revised_by for h in store.history(flt or HistoryFilter())}
+
+
+def site_summary(alerts: list[Alert]) -> list[tuple[float, str, int, list[str]]]:
+    return [(s.odometer_m, s.kind, s.alerts, s.alert_ids) for s in group_sites(alerts)]
+
+
+EARLY = alert("e1", 0.0, stage="early", score=0.7)
+FINAL = alert("f1c", 0.2, stage="final", revises="e1", kind="crack", odo=1000.4, score=0.8)
+WITHDRAWN = alert("w1", 0.2, stage="withdrawn", revises="e1", odo=1000.4, score=0.1)
+OTHER = alert("o1", 3600.0, vehicle="v2", odo=1001.0)  # an ordinary alert, another car, later
+
+
+@pytest.mark.parametrize("conclusion", [FINAL, WITHDRAWN], ids=["final", "withdrawn"])
+def test_both_arrival_orders_give_the_same_history_and_sites(
+    tmp_path: Path, conclusion: Alert
+) -> None:
+    results = []
+    for name, order in (("in-order", [EARLY, conclusion]), ("reversed", [conclusion, EARLY])):
+        store = AlertStore(tmp_path / f"{name}.db")
+        for a in [*order, OTHER]:  # one commit each: they arrive apart
+            assert store.insert([a]) == [True]
+        assert store.insert([EARLY, conclusion]) == [False, False]  # resends are stored once
+        rows = store.history(HistoryFilter())
+        current = store.query(HistoryFilter(current=True))
+        results.append(
+            (
+                [(h.alert.id, h.alert.stage, h.alert.revises, h.revised_by) for h in rows],
+                [a.id for a in current],
+                site_summary(store.query(HistoryFilter())),
+                site_summary(current),
+            )
+        )
+        store.close()
+    assert results[0] == results[1]
+    history, current_ids, sites_all, sites_current = results[0]
+    assert (EARLY.id, "early", None, conclusion.id) in history
+    assert (conclusion.id, conclusion.stage, "e1", None) in history
+    assert (OTHER.id, "final", None, None) in history
+    # The sites of the whole store and of the alerts that stand are the same sites.
+    assert sites_all == sites_current
+    if conclusion is FINAL:
+        assert current_ids == ["f1c", "o1"]
+        # The concluded early is replaced by its conclusion: the site is the crack and o1.
+        assert sites_all == [(pytest.approx(1000.7), "break", 2, ["f1c", "o1"])]
+    else:
+        assert current_ids == ["o1"]
+        assert sites_all == [(1001.0, "break", 1, ["o1"])]
+
+
+def test_withdrawn_removes_the_site_and_an_unconcluded_early_counts(tmp_path: Path) -> None:
+    store = AlertStore(tmp_path / "w.db")
+    store.insert([EARLY])
+    # While the conclusion is in flight the early alert is a site of its own: nothing missed.
+    sites = group_sites(store.query(HistoryFilter(current=True)))
+    assert [(s.kind, s.alert_ids) for s in sites] == [("break", ["e1"])]
+    assert revised_by(store) == {"e1": None}
+    store.insert([WITHDRAWN])
+    assert group_sites(store.query(HistoryFilter(current=True))) == []
+    assert group_sites(store.query(HistoryFilter())) == []
+    assert revised_by(store) == {"e1": "w1", "w1": None}
+    store.close()
+
+
+def test_stage_and_current_filters(tmp_path: Path) -> None:
+    store = AlertStore(tmp_path / "f.db")
+    e2 = alert("e2", 10.0, stage="early", odo=2000.0)  # not concluded yet
+    store.insert([EARLY, FINAL, e2, OTHER])
+    assert [a.id for a in store.query(HistoryFilter(stage="early"))] == ["e1", "e2"]
+    assert [a.id for a in store.query(HistoryFilter(stage="early", current=True))] == ["e2"]
+    assert [a.id for a in store.query(HistoryFilter(stage="final"))] == ["f1c", "o1"]
+    # kind=break leaves out the crack that concluded e1, yet e1 still does not stand.
+    assert [a.id for a in store.query(HistoryFilter(kind="break", current=True))] == ["e2", "o1"]
+    flt = HistoryFilter.from_params({"stage": "early", "current": "true", "vehicle": "v1"})
+    assert (flt.stage, flt.current, flt.vehicle) == ("early", True, "v1")
+    assert HistoryFilter.from_params({"current": "0"}).current is False
+    assert HistoryFilter.from_params({}).current is False
+    store.close()
+
+
+@pytest.mark.parametrize(
+    ("params", "what"),
+    [({"stage": "tentative"}, "stage='tentative'"), ({"current": "maybe"}, "current='maybe'")],
+)
+def test_bad_lifecycle_parameters_name_themselves(params: dict[str, str], what: str) -> None:
+    with pytest.raises(ValueError, match=what):
+        HistoryFilter.from_params(params)
+
+
+def test_a_car_cannot_conclude_another_cars_alert(tmp_path: Path) -> None:
+    store = AlertStore(tmp_path / "x.db")
+    intruder = alert("w9", 1.0, stage="withdrawn", revises="e1", vehicle="v2")
+    store.insert([EARLY, intruder])
+    assert revised_by(store) == {"e1": None, "w9": None}
+    assert [a.id for a in store.query(HistoryFilter(current=True))] == ["e1"]
+    assert conclusions([EARLY, intruder]) == {}
+    assert [a.id for a in standing([EARLY, intruder])] == ["e1"]
+    store.close()
+
+
+def test_a_second_conclusion_does_not_depend_on_arrival(tmp_path: Path) -> None:
+    # A buggy edge concluding one early alert twice: the earliest conclusion is the one.
+    late = alert("f2", 0.5, revises="e1", odo=1000.2)
+    for n, order in enumerate(([EARLY, FINAL, late], [late, EARLY, FINAL], [FINAL, late, EARLY])):
+        store = AlertStore(tmp_path / f"two-{n}.db")
+        for a in order:
+            store.insert([a])
+        assert revised_by(store)["e1"] == "f1c"
+        assert conclusions(order) == {"e1": "f1c"}
+        store.close()
+
+
+# The alerts table exactly as schema version 1 created it.
+OLD_SCHEMA = """
+CREATE TABLE alerts (
+    id TEXT PRIMARY KEY,
+    fleet TEXT NOT NULL,
+    vehicle TEXT NOT NULL,
+    side TEXT NOT NULL,
+    kind TEXT NOT NULL,
+    score REAL NOT NULL,
+    detected_ns INTEGER NOT NULL,
+    odometer_m REAL NOT NULL,
+    lat_deg REAL,
+    lon_deg REAL,
+    speed_mps REAL NOT NULL,
+    model_version TEXT NOT NULL,
+    threshold_version TEXT NOT NULL,
+    received_ns INTEGER NOT NULL,
+    payload TEXT NOT NULL
+);
+CREATE INDEX alerts_vehicle_time ON alerts (vehicle, detected_ns);
+CREATE INDEX alerts_time ON alerts (detected_ns);
+CREATE INDEX alerts_odometer ON alerts (odometer_m);
+CREATE TABLE rejected (
+    n INTEGER PRIMARY KEY AUTOINCREMENT,
+    received_ns INTEGER NOT NULL,
+    key TEXT NOT NULL,
+    reason TEXT NOT NULL,
+    detail TEXT NOT NULL,
+    size INTEGER NOT NULL
+);
+"""
+
+
+def old_database(path: Path) -> None:
+    """A file written by the version-1 collector: v1 payloads, no stage or revises anywhere."""
+    con = sqlite3.connect(path)
+    con.executescript(OLD_SCHEMA)
+    for i, a in enumerate([alert("old-1", 0.0), alert("old-2", 5.0, kind="crack", odo=3000.0)]):
+        d = a.to_dict()
+        d["version"] = 1
+        del d["stage"]
+        con.execute(
+            "INSERT INTO alerts VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (
+                a.id,
+                a.fleet,
+                a.vehicle,
+                a.side,
+                a.kind,
+                a.score,
+                a.detected_ns,
+                a.position.odometer_m,
+                None,
+                None,
+                a.speed_mps,
+                a.model_version,
+                a.threshold_version,
+                T0 + i,
+                json.dumps(d),
+            ),
+        )
+    con.commit()
+    con.close()
+
+
+def test_a_version_1_file_is_readable_as_it_is_and_migrated_in_place(tmp_path: Path) -> None:
+    db = tmp_path / "old.db"
+    old_database(db)
+    # Read-only (railfbg alerts --db on a file the collector has not opened since): no change.
+    ro = AlertStore(db, readonly=True)
+    assert revised_by(ro) == {"old-1": None, "old-2": None}
+    assert [a.stage for a in ro.query(HistoryFilter(stage="final", current=True))] == ["final"] * 2
+    assert ro.query(HistoryFilter(stage="early")) == []
+    ro.close()
+    con = sqlite3.connect(db)
+    assert "stage" not in {r[1] for r in con.execute("PRAGMA table_info(alerts)")}
+    con.close()
+
+    store = AlertStore(db)
+    con = sqlite3.connect(db)
+    cols = {r[1]: r for r in con.execute("PRAGMA table_info(alerts)")}
+    assert cols["stage"][2:5] == ("TEXT", 1, "'final'")  # type, NOT NULL, default
+    assert cols["revises"][2] == "TEXT"
+    assert "alerts_revises" in {r[1] for r in con.execute("PRAGMA index_list(alerts)")}
+    assert con.execute("SELECT id, stage, revises FROM alerts ORDER BY id").fetchall() == [
+        ("old-1", "final", None),
+        ("old-2", "final", None),
+    ]
+    con.close()
+    old = store.query(HistoryFilter())
+    assert [(a.id, a.version, a.stage, a.revises) for a in old] == [
+        ("old-1", 1, "final", None),
+        ("old-2", 1, "final", None),
+    ]
+    # New alerts go into the migrated table and the lifecycle works there.
+    assert store.insert([FINAL, EARLY]) == [True, True]
+    assert revised_by(store) == {"old-1": None, "e1": "f1c", "f1c": None, "old-2": None}
+    assert [a.id for a in store.query(HistoryFilter(current=True))] == ["old-1", "f1c", "old-2"]
+    store.close()
+    # Opening it again finds nothing left to migrate.
+    AlertStore(db).close()
