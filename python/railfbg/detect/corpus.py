@@ -159,6 +159,8 @@ def read_passes(directory: str | Path) -> Iterator[Pass]:
                 for j, m in enumerate(meta):
                     if first + j >= n_max:
                         break
+                    if "error" in m:  # a pass that failed in the sweep: no arrays
+                        continue
                     t = z[f"p{j}/t"]
                     fs = 1.0 / float(t[1] - t[0]) if t.size > 1 else float("nan")
                     yield Pass(

@@ -28,7 +28,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         description=(
             "Simulate every pass of a sweep file (grid and/or random draws over scenario "
             "fields) on all local cores, one .npz per shard plus manifest.json in the output "
-            "directory; finished shards are not redone when the sweep is run again."
+            "directory; finished shards are not redone when the sweep is run again. A pass "
+            "that fails is recorded in the manifest and the sweep goes on; the exit code is 1 "
+            "if any failed, and running the sweep again retries only those."
         ),
     )
     sw.add_argument("sweep", type=Path, help="sweep file (.toml or .json)")
@@ -66,7 +68,7 @@ def _simulate(args: argparse.Namespace) -> int:
 
 def _sweep(args: argparse.Namespace) -> int:
     from railfbg.cli import CommandError
-    from railfbg.sim.sweep import Sweep, dask_submitter, run_sweep
+    from railfbg.sim.sweep import Sweep, dask_submitter, run_sweep, summary
 
     try:
         sweep = Sweep.load(args.sweep)
@@ -83,9 +85,7 @@ def _sweep(args: argparse.Namespace) -> int:
         except RuntimeError as exc:
             raise CommandError(str(exc)) from None
     manifest = run_sweep(sweep, args.output, workers=args.workers, submit=submit)
-    n_done = sum(len(s["passes"]) for s in manifest["shards"].values() if s.get("done"))
-    print(
-        f"{args.output}: {n_done}/{manifest['n_passes']} passes in "
-        f"{len(manifest['shards'])} shards ({manifest['seconds']:.1f} s this run)"
-    )
-    return 0
+    print(summary(manifest, args.output))
+    # Non-zero when any pass failed (its shard holds the others): a script or a scheduler
+    # sees that the corpus is incomplete; running the sweep again retries the failures.
+    return 1 if manifest["n_failed"] else 0

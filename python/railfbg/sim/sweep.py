@@ -34,8 +34,8 @@ import math
 import os
 import sys
 import time
+import zipfile
 from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -140,33 +140,239 @@ def _set(scen: dict[str, Any], key: str, value: Any) -> None:
         target[last] = value
 
 
-def run_shard(passes: list[dict[str, Any]], path: str) -> tuple[str, int]:
-    """Simulate the passes of one shard and write it atomically. Returns (path, passes)."""
+ShardTask = tuple[list[dict[str, Any]], str, list[int] | None]
+"""One shard to run: its scenario dicts, the shard path, and the local indices to simulate
+(None = all; a list = retry those passes and keep the others from the existing file)."""
+
+Failure = tuple[int, str]
+"""A pass that raised: its index within the shard and ``"Type: first line of the message"``."""
+
+ShardDone = tuple[str, int, list[Failure]]
+"""What a finished shard reports: (path, passes in the shard, failed passes)."""
+
+
+def describe_error(exc: BaseException) -> str:
+    """``"Type: first line of the message"`` (what the manifest records for a failure)."""
+    lines = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {lines[0]}" if lines else type(exc).__name__
+
+
+def _pass_arrays(arrays: dict[str, Any], pre: str, r: Any) -> None:
+    arrays[pre + "t"] = r.t
+    arrays[pre + "x"] = r.x
+    arrays[pre + "contact_force"] = r.contact_force
+    arrays[pre + "rail_deflection"] = r.rail_deflection
+    arrays[pre + "labels"] = r.labels
+    for body in BODIES:
+        arrays[pre + f"{body}_displacement"] = r.displacement[body]
+        arrays[pre + f"{body}_velocity"] = r.velocity[body]
+        arrays[pre + f"{body}_acceleration"] = r.acceleration[body]
+
+
+def _kept_passes(path: str, n: int, only: list[int]) -> tuple[dict[str, Any], list[Any]] | None:
+    """The arrays and metadata of the passes of an existing shard that are not retried, or
+    None when the file is missing or does not match (then the whole shard is simulated)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["passes_json"]))
+            if len(meta) != n:
+                return None
+            retry = set(only)
+            keep = [j for j in range(n) if j not in retry]
+            if any("error" in meta[j] for j in keep):
+                return None
+            arrays = {k: z[k] for k in z.files if k.split("/", 1)[0] in {f"p{j}" for j in keep}}
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile):
+        return None
+    return arrays, meta
+
+
+def run_shard(passes: list[dict[str, Any]], path: str, only: list[int] | None = None) -> ShardDone:
+    """Simulate the passes of one shard and write it atomically; returns (path, passes, failed).
+
+    A pass that raises is recorded, not fatal: the shard is written with the good passes
+    (arrays ``p<j>/...``) and an ``{"scenario", "error"}`` entry in ``passes_json`` for each
+    failed one, which has no arrays. ``only`` retries those local indices of an existing shard
+    and keeps the other passes from the file (all are simulated if it is missing or
+    different).
+    """
+    from railfbg.sim.profile import LABELS
     from railfbg.sim.solver import simulate
 
     arrays: dict[str, Any] = {"format_version": np.array(MANIFEST_VERSION)}
-    meta = []
-    for j, scen in enumerate(passes):
-        r = simulate(Scenario.from_dict(scen))
-        pre = f"p{j}/"
-        arrays[pre + "t"] = r.t
-        arrays[pre + "x"] = r.x
-        arrays[pre + "contact_force"] = r.contact_force
-        arrays[pre + "rail_deflection"] = r.rail_deflection
-        arrays[pre + "labels"] = r.labels
-        for body in BODIES:
-            arrays[pre + f"{body}_displacement"] = r.displacement[body]
-            arrays[pre + f"{body}_velocity"] = r.velocity[body]
-            arrays[pre + f"{body}_acceleration"] = r.acceleration[body]
-        meta.append({"scenario": scen, "items": r.items, "info": r.info})
-    arrays["label_names"] = np.array(r.label_names)
+    meta: list[Any] = [None] * len(passes)
+    todo: list[int] = list(range(len(passes)))
+    if only is not None:
+        kept = _kept_passes(path, len(passes), only)
+        if kept is not None:
+            arrays.update(kept[0])
+            meta = kept[1]
+            todo = sorted(set(only))
+    failed: list[Failure] = []
+    for j in todo:
+        scen = passes[j]
+        try:
+            r = simulate(Scenario.from_dict(scen))
+        except Exception as exc:  # one bad pass must not stop a sweep of thousands
+            err = describe_error(exc)
+            failed.append((j, err))
+            meta[j] = {"scenario": scen, "error": err}
+            continue
+        _pass_arrays(arrays, f"p{j}/", r)
+        meta[j] = {"scenario": scen, "items": r.items, "info": r.info}
+    arrays["label_names"] = np.array(LABELS)
     arrays["passes_json"] = np.array(json.dumps(meta))
     tmp = path + ".tmp.npz"
     # Stored, not deflated: the float records shrink by only ~15 % and zlib cost 10-25 ms a
     # pass, a tenth of the simulation. np.load reads either.
     np.savez(tmp, **arrays)
     os.replace(tmp, path)
-    return path, len(passes)
+    return path, len(passes), failed
+
+
+@dataclass(frozen=True)
+class ShardLost:
+    """A shard that produced no file: its worker died, or its task raised outside the passes."""
+
+    path: str
+    reason: str
+
+
+Submitter = Callable[[list[ShardTask]], Iterator[ShardDone | tuple[str, int] | ShardLost]]
+"""Runs shard tasks somewhere and yields each as it ends: a finished shard (a 2-tuple (path, n)
+is read as no failures) or a :class:`ShardLost`."""
+
+
+def _shard_index(name: str) -> int:
+    return int(name[6:11])
+
+
+def _count_failed(manifest: dict[str, Any]) -> tuple[int, list[str]]:
+    n, names = 0, []
+    for name, e in manifest["shards"].items():
+        if e.get("failed") or e.get("error"):
+            names.append(name)
+            n += len(e["failed"]) if e.get("done") else len(e.get("passes", []))
+    return n, sorted(names)
+
+
+def run_sweep(
+    sweep: Sweep,
+    out_dir: str | Path,
+    workers: int | None = None,
+    submit: Submitter | None = None,
+) -> dict[str, Any]:
+    """Run every unfinished shard (all local cores by default); returns the manifest.
+
+    Finished shards are skipped; a shard with failed passes is run again for those passes only
+    (the good ones are kept from its file); a shard lost to a dead worker is run again whole.
+    The manifest records per shard ``passes`` (its pass indices), ``failed`` (``[{"pass": i,
+    "error": "Type: message"}]``) or, for a lost shard, ``done: false`` and ``error``; at the
+    top ``n_failed`` (failed passes, a lost shard's passes included) and ``failed_shards``.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    manifest_path = out / "manifest.json"
+    manifest: dict[str, Any] = {"format_version": MANIFEST_VERSION, "shards": {}}
+    if manifest_path.exists():
+        manifest = json.loads(manifest_path.read_text())
+    manifest["n_passes"] = len(sweep.passes)
+    manifest["passes_per_shard"] = sweep.passes_per_shard
+    todo: list[ShardTask] = []
+    for k in range(sweep.n_shards):
+        name = f"shard_{k:05d}.npz"
+        entry = manifest["shards"].get(name)
+        passes = sweep.shard(k)
+        if entry and entry.get("done") and (out / name).exists():
+            failed = entry.get("failed") or []
+            if not failed:
+                continue
+            first = k * sweep.passes_per_shard
+            only = [int(f["pass"]) - first for f in failed]
+            todo.append(
+                (passes, str(out / name), only if all(0 <= j < len(passes) for j in only) else None)
+            )
+        else:
+            todo.append((passes, str(out / name), None))
+    total = sum(len(p) if only is None else len(only) for p, _, only in todo)
+    retried = {path: only for _, path, only in todo}
+    done = 0
+    t0 = time.perf_counter()
+    show = bar(total, "passes")
+    last_write = -math.inf
+    unwritten = False
+
+    def write_manifest() -> None:
+        nonlocal last_write, unwritten
+        manifest["n_failed"], manifest["failed_shards"] = _count_failed(manifest)
+        tmp = manifest_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(manifest, indent=1))
+        os.replace(tmp, manifest_path)
+        last_write = time.perf_counter()
+        unwritten = False
+
+    def record(item: ShardDone | tuple[str, int]) -> None:
+        nonlocal done, unwritten
+        path, n = item[0], item[1]
+        failed: list[Failure] = list(item[2]) if len(item) > 2 else []
+        only = retried.get(path)
+        done += n if only is None else len(only)
+        name = Path(path).name
+        first = _shard_index(name) * sweep.passes_per_shard
+        entry: dict[str, Any] = {"done": True, "passes": [first + j for j in range(n)]}
+        if failed:
+            entry["failed"] = [{"pass": first + j, "error": err} for j, err in failed]
+        manifest["shards"][name] = entry
+        unwritten = True
+        # At most once a second (a manifest of thousands of shards takes 0.1-0.2 s to write,
+        # which once per shard would keep the parent busy beside the workers); a shard done
+        # but not yet in the manifest is only simulated again by a rerun.
+        if time.perf_counter() - last_write >= MANIFEST_WRITE_INTERVAL:
+            write_manifest()
+        show(done)
+
+    def lost(exc: ShardLost) -> None:
+        nonlocal unwritten
+        name = Path(exc.path).name
+        k = _shard_index(name)
+        n = len(sweep.shard(k))
+        first = k * sweep.passes_per_shard
+        old = manifest["shards"].get(name)
+        if old and old.get("done") and (out / name).exists():
+            # A retry of some passes died: the file still holds the earlier good passes.
+            old = dict(old, failed=[
+                {"pass": int(f["pass"]), "error": f"ShardLost: {exc.reason}"}
+                for f in old.get("failed", [])
+            ])  # fmt: skip
+            manifest["shards"][name] = old
+        else:
+            manifest["shards"][name] = {
+                "done": False,
+                "passes": [first + j for j in range(n)],
+                "error": exc.reason,
+            }
+        unwritten = True
+
+    try:
+        if submit is not None:
+            results: Iterator[ShardDone | tuple[str, int] | ShardLost] = submit(todo)
+        elif (workers or os.cpu_count() or 1) == 1 or len(todo) <= 1:
+            results = (run_shard(*task) for task in todo)
+        else:
+            from railfbg.sim.sweep_pool import run_pool
+
+            _warm_before_fork()
+            results = run_pool(todo, workers or os.cpu_count() or 1)
+        for item in results:
+            if isinstance(item, ShardLost):
+                lost(item)
+            else:
+                record(item)
+    finally:
+        if unwritten or not manifest_path.exists():
+            write_manifest()
+    manifest["seconds"] = time.perf_counter() - t0
+    return manifest
 
 
 def _warm_before_fork() -> None:
@@ -181,84 +387,29 @@ def _warm_before_fork() -> None:
     simulate(Scenario(track_length=8.0, start_position=2.0, duration=0.005))
 
 
-def run_sweep(
-    sweep: Sweep,
-    out_dir: str | Path,
-    workers: int | None = None,
-    submit: Callable[[list[tuple[list[dict[str, Any]], str]]], Iterator[tuple[str, int]]]
-    | None = None,
-) -> dict[str, Any]:
-    """Run every unfinished shard (all local cores by default); returns the manifest."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    manifest_path = out / "manifest.json"
-    manifest: dict[str, Any] = {"format_version": MANIFEST_VERSION, "shards": {}}
-    if manifest_path.exists():
-        manifest = json.loads(manifest_path.read_text())
-    manifest["n_passes"] = len(sweep.passes)
-    manifest["passes_per_shard"] = sweep.passes_per_shard
-    todo = []
-    for k in range(sweep.n_shards):
-        name = f"shard_{k:05d}.npz"
-        entry = manifest["shards"].get(name)
-        if entry and entry.get("done") and (out / name).exists():
-            continue
-        todo.append((sweep.shard(k), str(out / name)))
-    total = sum(len(p) for p, _ in todo)
-    done = 0
-    t0 = time.perf_counter()
-    show = bar(total, "passes")
-    last_write = -math.inf
-    unwritten = False
-
-    def write_manifest() -> None:
-        nonlocal last_write, unwritten
-        tmp = manifest_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(manifest, indent=1))
-        os.replace(tmp, manifest_path)
-        last_write = time.perf_counter()
-        unwritten = False
-
-    def record(path: str, n: int) -> None:
-        nonlocal done, unwritten
-        done += n
-        name = Path(path).name
-        k = int(name[6:11])
-        manifest["shards"][name] = {
-            "done": True,
-            "passes": [k * sweep.passes_per_shard + j for j in range(n)],
-        }
-        unwritten = True
-        # At most once a second (a manifest of thousands of shards takes 0.1-0.2 s to write,
-        # which once per shard would keep the parent busy beside the workers); a shard done
-        # but not yet in the manifest is only simulated again by a rerun.
-        if time.perf_counter() - last_write >= MANIFEST_WRITE_INTERVAL:
-            write_manifest()
-        show(done)
-
-    try:
-        if submit is not None:
-            for path, n in submit(todo):
-                record(path, n)
-        elif (workers or os.cpu_count() or 1) == 1 or len(todo) <= 1:
-            for passes, path in todo:
-                record(*run_shard(passes, path))
-        else:
-            _warm_before_fork()
-            with ProcessPoolExecutor(max_workers=workers or os.cpu_count()) as pool:
-                futures = [pool.submit(run_shard, passes, path) for passes, path in todo]
-                for fut in as_completed(futures):
-                    record(*fut.result())
-    finally:
-        if unwritten:
-            write_manifest()
-    manifest["seconds"] = time.perf_counter() - t0
-    return manifest
+def summary(manifest: dict[str, Any], out_dir: str | Path) -> str:
+    """One or two lines for the end of a sweep: passes done, and the failures if any."""
+    shards = manifest["shards"]
+    n_ok = sum(
+        len(e["passes"]) - len(e.get("failed", [])) for e in shards.values() if e.get("done")
+    )
+    n_failed, names = _count_failed(manifest)
+    text = (
+        f"{out_dir}: {n_ok}/{manifest['n_passes']} passes in {len(shards)} shards "
+        f"({manifest.get('seconds', 0.0):.1f} s this run)"
+    )
+    if n_failed:
+        lost = [n for n in names if not shards[n].get("done")]
+        text += (
+            f"\n{n_failed} passes failed in {len(names)} shards"
+            + (f" ({len(lost)} lost to a dead worker: {', '.join(lost[:5])})" if lost else "")
+            + f"; the errors are listed in {Path(out_dir) / 'manifest.json'} "
+            f"(shards.<name>.failed / .error); run the sweep again to retry them"
+        )
+    return text
 
 
-def dask_submitter(
-    address: str,
-) -> Callable[[list[tuple[list[dict[str, Any]], str]]], Iterator[tuple[str, int]]]:
+def dask_submitter(address: str) -> Submitter:
     """Run shards on a Dask cluster (optional extra ``distributed``); files land where the
     workers write them, so the output directory must be shared."""
     try:
@@ -269,12 +420,20 @@ def dask_submitter(
             "--scheduler needs the optional 'distributed' package (pip install distributed)"
         ) from exc
 
-    def submit(todo: list[tuple[list[dict[str, Any]], str]]) -> Iterator[tuple[str, int]]:
+    def submit(todo: list[ShardTask]) -> Iterator[ShardDone | ShardLost]:
         client = Client(address)
         try:
-            futures = [client.submit(run_shard, passes, path, pure=False) for passes, path in todo]
+            futures = {
+                client.submit(run_shard, passes, path, only, pure=False): path
+                for passes, path, only in todo
+            }
             for fut in dask_completed(futures):
-                yield fut.result()
+                try:
+                    result: ShardDone = fut.result()
+                except Exception as exc:  # a lost worker or a failed task: this shard only
+                    yield ShardLost(futures[fut], describe_error(exc))
+                    continue
+                yield result
         finally:
             client.close()
 
