@@ -6,12 +6,12 @@ same answers.
 
 from __future__ import annotations
 
-import json
 import sqlite3
 from pathlib import Path
 
 import pytest
 
+from alerts_helpers.legacy import old_database
 from railfbg.alerts import Alert, AlertStore, HistoryFilter, group_sites
 from railfbg.alerts.sites import conclusions, standing
 
@@ -160,74 +160,9 @@ def test_a_second_conclusion_does_not_depend_on_arrival(tmp_path: Path) -> None:
         store.close()
 
 
-# The alerts table exactly as schema version 1 created it.
-OLD_SCHEMA = """
-CREATE TABLE alerts (
-    id TEXT PRIMARY KEY,
-    fleet TEXT NOT NULL,
-    vehicle TEXT NOT NULL,
-    side TEXT NOT NULL,
-    kind TEXT NOT NULL,
-    score REAL NOT NULL,
-    detected_ns INTEGER NOT NULL,
-    odometer_m REAL NOT NULL,
-    lat_deg REAL,
-    lon_deg REAL,
-    speed_mps REAL NOT NULL,
-    model_version TEXT NOT NULL,
-    threshold_version TEXT NOT NULL,
-    received_ns INTEGER NOT NULL,
-    payload TEXT NOT NULL
-);
-CREATE INDEX alerts_vehicle_time ON alerts (vehicle, detected_ns);
-CREATE INDEX alerts_time ON alerts (detected_ns);
-CREATE INDEX alerts_odometer ON alerts (odometer_m);
-CREATE TABLE rejected (
-    n INTEGER PRIMARY KEY AUTOINCREMENT,
-    received_ns INTEGER NOT NULL,
-    key TEXT NOT NULL,
-    reason TEXT NOT NULL,
-    detail TEXT NOT NULL,
-    size INTEGER NOT NULL
-);
-"""
-
-
-def old_database(path: Path) -> None:
-    """A file written by the version-1 collector: v1 payloads, no stage or revises anywhere."""
-    con = sqlite3.connect(path)
-    con.executescript(OLD_SCHEMA)
-    for i, a in enumerate([alert("old-1", 0.0), alert("old-2", 5.0, kind="crack", odo=3000.0)]):
-        d = a.to_dict()
-        d["version"] = 1
-        del d["stage"]
-        con.execute(
-            "INSERT INTO alerts VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-            (
-                a.id,
-                a.fleet,
-                a.vehicle,
-                a.side,
-                a.kind,
-                a.score,
-                a.detected_ns,
-                a.position.odometer_m,
-                None,
-                None,
-                a.speed_mps,
-                a.model_version,
-                a.threshold_version,
-                T0 + i,
-                json.dumps(d),
-            ),
-        )
-    con.commit()
-    con.close()
-
-
 def test_a_version_1_file_is_readable_as_it_is_and_migrated_in_place(tmp_path: Path) -> None:
     db = tmp_path / "old.db"
-    old_database(db)
+    old_database(db, [alert("old-1", 0.0), alert("old-2", 5.0, kind="crack", odo=3000.0)])
     # Read-only (railfbg alerts --db on a file the collector has not opened since): no change.
     ro = AlertStore(db, readonly=True)
     assert revised_by(ro) == {"old-1": None, "old-2": None}

@@ -17,7 +17,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from railfbg.alerts.schema import KINDS
+from railfbg.alerts.schema import KINDS, STAGES
 from railfbg.dashboard.labels import STATUSES, validate_label
 from railfbg.dashboard.view import AlertRow, FleetView, SiteView, Snapshot
 
@@ -118,6 +118,8 @@ class AlertQuery:
     to_m: float | None = None
     confirmed: bool | None = None
     label: str | None = None
+    stage: str | None = None
+    current: bool | None = None
     before_seq: int | None = None
     after_seq: int | None = None
     limit: int = DEFAULT_LIMIT
@@ -136,6 +138,8 @@ class AlertQuery:
             to_m=_float(params, "to_m"),
             confirmed=_bool(params, "confirmed"),
             label=_choice(params, "label", LABEL_FILTERS),
+            stage=_choice(params, "stage", STAGES),
+            current=_bool(params, "current"),
             before_seq=_int(params, "before_seq", 0, _NS_MAX),
             after_seq=_int(params, "after_seq", 0, _NS_MAX),
             limit=_int(params, "limit", 1, MAX_LIMIT) or DEFAULT_LIMIT,
@@ -146,13 +150,22 @@ class AlertQuery:
             raise ApiError(400, f"from_m={q.from_m} is beyond to_m={q.to_m}")
         return q
 
-    def matches(self, r: AlertRow, site: SiteView | None) -> bool:
-        """Whether alert ``r`` (in ``site``) passes every filter."""
+    def matches(self, r: AlertRow, site: SiteView | None, revised_by: str | None = None) -> bool:
+        """Whether alert ``r`` (in ``site``, concluded by ``revised_by``) passes every filter.
+
+        ``current``: the alert stands now (not concluded by another alert, not withdrawn).
+        """
         if self.fleet is not None and r.fleet != self.fleet:
             return False
         if self.vehicle is not None and r.vehicle != self.vehicle:
             return False
         if self.kind is not None and r.kind != self.kind:
+            return False
+        if self.stage is not None and r.stage != self.stage:
+            return False
+        if self.current is not None and (
+            (revised_by is None and r.stage != "withdrawn") != self.current
+        ):
             return False
         if self.since_ns is not None and r.detected_ns < self.since_ns:
             return False
@@ -177,9 +190,13 @@ class AlertQuery:
         return True
 
 
-def alert_summary(r: AlertRow, site: SiteView | None) -> dict[str, Any]:
-    """An alert as the list shows it: its columns plus its site's id, confirmation and label."""
+def alert_summary(
+    r: AlertRow, site: SiteView | None, revised_by: str | None = None
+) -> dict[str, Any]:
+    """An alert as the list shows it: its columns (``stage`` and ``revises`` among them), the
+    id of the alert concluding it (``revised_by``), its site's id, confirmation and label."""
     d = dict(vars(r))  # flat dataclass: a copy of its fields, without asdict's deep copy
+    d["revised_by"] = revised_by
     d["site_id"] = None if site is None else site.site_id
     d["confirmed"] = site is not None and site.site.confirmed
     d["label"] = None if site is None or site.label is None else site.label.status
@@ -194,7 +211,7 @@ def list_alerts(snap: Snapshot, params: Mapping[str, list[str]]) -> dict[str, An
     else:
         page, matched = [], 0
         for r in snap.newest:
-            if q.matches(r, snap.site_of.get(r.id)):
+            if q.matches(r, snap.site_of.get(r.id), snap.revised_by.get(r.id)):
                 matched += 1
                 if len(page) < q.limit:
                     page.append(r)
@@ -202,7 +219,9 @@ def list_alerts(snap: Snapshot, params: Mapping[str, list[str]]) -> dict[str, An
         "seq": snap.seq,
         "total": len(snap.rows),
         "matched": matched,
-        "alerts": [alert_summary(r, snap.site_of.get(r.id)) for r in page],
+        "alerts": [
+            alert_summary(r, snap.site_of.get(r.id), snap.revised_by.get(r.id)) for r in page
+        ],
         "vehicles": snap.vehicles,
     }
 
@@ -236,7 +255,9 @@ def get_site(snap: Snapshot, site_id: str) -> dict[str, Any]:
     v = _site(snap, site_id)
     d = v.to_dict()
     d["alerts_detail"] = [
-        alert_summary(snap.by_id[i], v) for i in v.site.alert_ids if i in snap.by_id
+        alert_summary(snap.by_id[i], v, snap.revised_by.get(i))
+        for i in v.site.alert_ids
+        if i in snap.by_id
     ]
     return d
 
@@ -246,6 +267,9 @@ def _site(snap: Snapshot, site_id: str) -> SiteView:
     if v is None:
         # A label's anchor may since have become a later member of a site: find that site.
         v = snap.site_of.get(site_id)
+    if v is None and site_id in snap.revised_by:
+        # An early alert's site is now its conclusion's (none if that was a withdrawal).
+        v = snap.site_of.get(snap.revised_by[site_id])
     if v is None:
         raise ApiError(404, f"no site {site_id!r}")
     return v
@@ -261,7 +285,15 @@ def get_alert(view: FleetView, alert_id: str) -> dict[str, Any]:
     row, alert = found
     snap = view.snapshot()
     site = snap.site_of.get(alert_id)
-    d = alert_summary(row, site)
+    d = alert_summary(row, site, snap.revised_by.get(alert_id))
+    # What this alert concludes and what concludes it, as the list shows them (None if absent).
+    for name, other_id in (("revises_alert", row.revises), ("revised_by_alert", d["revised_by"])):
+        other = snap.by_id.get(other_id) if other_id is not None else None
+        d[name] = (
+            None
+            if other is None
+            else alert_summary(other, snap.site_of.get(other.id), snap.revised_by.get(other.id))
+        )
     d["alert"] = alert.to_dict()
     d["alert"]["excerpt"].pop("samples", None)  # they are in "signal", once
     d["site"] = None if site is None else site.to_dict()
@@ -318,6 +350,7 @@ EXPORT_FIELDS = (
     "vehicle",
     "side",
     "kind",
+    "stage",
     "score",
     "detected_ns",
     "odometer_m",
@@ -356,6 +389,7 @@ def export_rows(snap: Snapshot) -> list[dict[str, Any]]:
                     "vehicle": r.vehicle,
                     "side": r.side,
                     "kind": r.kind,
+                    "stage": r.stage,
                     "score": r.score,
                     "detected_ns": r.detected_ns,
                     "odometer_m": r.odometer_m,

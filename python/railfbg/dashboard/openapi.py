@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from railfbg import __version__
-from railfbg.alerts.schema import KINDS, SIDES
+from railfbg.alerts.schema import KINDS, SIDES, STAGES
 from railfbg.dashboard.api import DEFAULT_LIMIT, LABEL_FILTERS, MAX_BODY_BYTES, MAX_LIMIT
 from railfbg.dashboard.labels import MAX_BY, MAX_NOTE, STATUSES
 
@@ -48,6 +48,21 @@ _ALERT_SUMMARY: dict[str, Any] = {
         "vehicle": {"type": "string"},
         "side": {"type": "string", "enum": list(SIDES)},
         "kind": {"type": "string", "enum": list(KINDS)},
+        "stage": {
+            "type": "string",
+            "enum": list(STAGES),
+            "description": "early: first look at a large impact, a conclusion follows; final: "
+            "the full classification; withdrawn: the early alert it revises was no defect",
+        },
+        "revises": {
+            "type": ["string", "null"],
+            "description": "id of the early alert this one concludes",
+        },
+        "revised_by": {
+            "type": ["string", "null"],
+            "description": "id of the alert concluding this one (a concluded early alert is "
+            "superseded by it)",
+        },
         "score": _NUM,
         "detected_ns": {**_NS, "description": "detection time, UTC ns"},
         "received_ns": {**_NS, "description": "when the collector stored it, UTC ns"},
@@ -57,7 +72,10 @@ _ALERT_SUMMARY: dict[str, Any] = {
         "speed_mps": _NUM,
         "model_version": {"type": "string"},
         "threshold_version": {"type": "string"},
-        "site_id": {"type": ["string", "null"]},
+        "site_id": {
+            "type": ["string", "null"],
+            "description": "null for an alert that does not stand (concluded or withdrawn)",
+        },
         "confirmed": {"type": "boolean", "description": "its site was seen by >= 2 vehicles"},
         "label": {"type": ["string", "null"], "enum": [*STATUSES, None]},
     },
@@ -82,7 +100,11 @@ _LABEL: dict[str, Any] = {
 
 _SITE: dict[str, Any] = {
     "type": "object",
-    "description": "Alerts of several passes within the site radius (docs/alerts.md).",
+    "description": (
+        "Alerts of several passes within the site radius (docs/alerts.md), counting only the "
+        "alerts that stand: a concluded early alert is replaced by its conclusion, a "
+        "withdrawal and its early alert add nothing, an early alert not yet concluded counts."
+    ),
     "properties": {
         "site_id": {"type": "string", "description": "id of the site's earliest alert"},
         "fleet": {"type": "string"},
@@ -148,6 +170,13 @@ def openapi_document() -> dict[str, Any]:
         _q("to_m", _NUM, "odometer at or before (m)"),
         _q("confirmed", _BOOL, "only alerts whose site is (not) confirmed by >= 2 vehicles"),
         _q("label", {"type": "string", "enum": list(LABEL_FILTERS)}, "site's current label"),
+        _q("stage", {"type": "string", "enum": list(STAGES)}, "only this stage"),
+        _q(
+            "current",
+            _BOOL,
+            "true: only alerts that stand now (not concluded by another, not withdrawn); "
+            "false: only those that do not",
+        ),
         _q("before_seq", _NS, "only alerts stored before this seq (paging)"),
         _q("after_seq", _NS, "only alerts stored after this seq (what is new)"),
         _q(
@@ -208,6 +237,20 @@ def openapi_document() -> dict[str, Any]:
                                     ]
                                 },
                                 "signal": {"$ref": "#/components/schemas/Signal"},
+                                "revises_alert": {
+                                    "oneOf": [
+                                        {"$ref": "#/components/schemas/AlertSummary"},
+                                        {"type": "null"},
+                                    ],
+                                    "description": "the early alert this one concludes, if stored",
+                                },
+                                "revised_by_alert": {
+                                    "oneOf": [
+                                        {"$ref": "#/components/schemas/AlertSummary"},
+                                        {"type": "null"},
+                                    ],
+                                    "description": "the alert concluding this one, if any",
+                                },
                             },
                         },
                     ]

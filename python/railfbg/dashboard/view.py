@@ -7,6 +7,11 @@ what "new since" means to a person watching), and sites are regrouped with the a
 :func:`~railfbg.alerts.sites.group_sites` over light :class:`Alert` objects built from the
 indexed columns, so that the excerpts (up to ~25 kB of JSON each) are parsed only for the one
 alert a page shows.
+
+Early alerts and their conclusions (docs/alerts.md): every alert is a row of the list, with
+``stage``, ``revises`` and ``revised_by`` (found from the rows, so it is the same whichever of a
+pair was stored first); sites hold only the alerts that stand, as the alerts part's own rule
+says, and a label anchored to an early alert follows it to the alert that concluded it.
 """
 
 from __future__ import annotations
@@ -19,13 +24,17 @@ from pathlib import Path
 from typing import Any
 
 from railfbg.alerts.schema import Alert, Excerpt, Position, alert_from_dict
-from railfbg.alerts.sites import Site, group_sites
+from railfbg.alerts.sites import Site, conclusions, group_sites
 from railfbg.dashboard.labels import Label, LabelStore
 
 _COLUMNS = (
     "rowid, id, fleet, vehicle, side, kind, score, detected_ns, odometer_m, lat_deg, lon_deg, "
     "speed_mps, model_version, threshold_version, received_ns"
 )
+# A file the collector has not opened since schema version 2 lacks these columns; this side is
+# read-only and cannot migrate it, so it reads every row as a final alert that revises nothing.
+_LIFECYCLE = ", stage, revises"
+_NO_LIFECYCLE = ", 'final', NULL"
 
 
 @dataclass(frozen=True)
@@ -47,6 +56,8 @@ class AlertRow:
     model_version: str
     threshold_version: str
     received_ns: int
+    stage: str = "final"
+    revises: str | None = None
 
     def light_alert(self) -> Alert:
         """An :class:`Alert` with an empty excerpt, enough for site grouping."""
@@ -63,6 +74,8 @@ class AlertRow:
             model_version=self.model_version,
             threshold_version=self.threshold_version,
             excerpt=Excerpt(fs_hz=1.0, t0_ns=0),
+            stage=self.stage,
+            revises=self.revises,
         )
 
 
@@ -113,6 +126,7 @@ class Snapshot:
     site_of: dict[str, SiteView] = field(default_factory=dict)  # alert id -> its site
     site_by_id: dict[str, SiteView] = field(default_factory=dict)
     vehicles: list[str] = field(default_factory=list)  # every vehicle with an alert, sorted
+    revised_by: dict[str, str] = field(default_factory=dict)  # alert id -> id concluding it
     seq: int = 0  # newest alert rowid included
     label_n: int = 0  # newest label included
 
@@ -140,12 +154,17 @@ class FleetView:
             )
             self._db.execute("PRAGMA busy_timeout=5000")
             self._db.execute("SELECT 1 FROM alerts LIMIT 1").fetchall()
+            self._columns = _COLUMNS + self._lifecycle_columns()
         except sqlite3.Error as exc:
             raise OSError(f"alert database {self.path}: {exc}") from None
         self._lock = threading.Lock()  # the read connection
         self._build_lock = threading.Lock()  # one snapshot rebuild at a time
         self._snap = Snapshot()
         self._alert_count = 0
+
+    def _lifecycle_columns(self) -> str:
+        have = {str(r[1]) for r in self._db.execute("PRAGMA table_info(alerts)")}
+        return _LIFECYCLE if {"stage", "revises"} <= have else _NO_LIFECYCLE
 
     def close(self) -> None:
         """Close both connections."""
@@ -184,8 +203,11 @@ class FleetView:
                 start = 0
             else:
                 start = snap.seq
+            if self._columns.endswith(_NO_LIFECYCLE):
+                # The collector may have migrated the file since we opened it.
+                self._columns = _COLUMNS + self._lifecycle_columns()
             cur = self._db.execute(
-                f"SELECT {_COLUMNS} FROM alerts WHERE rowid > ? AND rowid <= ? ORDER BY rowid",
+                f"SELECT {self._columns} FROM alerts WHERE rowid > ? AND rowid <= ? ORDER BY rowid",
                 (start, seq),
             )
             added = [AlertRow(*r) for r in cur]
@@ -206,6 +228,7 @@ class FleetView:
 
     def _build(self, rows: list[AlertRow], lights: list[Alert], seq: int, label_n: int) -> Snapshot:
         by_id = {r.id: r for r in rows}
+        revised_by = conclusions(lights)
         grouped = group_sites(lights, radius_m=self.site_radius_m)
         # Latest label per anchor alert id; a site takes the newest among its alerts' anchors.
         latest: dict[str, Label] = {}
@@ -216,7 +239,12 @@ class FleetView:
         for s in grouped:
             members = [by_id[i] for i in s.alert_ids if i in by_id]
             first = min(members, key=lambda r: (r.detected_ns, r.id))
-            found = [latest[i] for i in s.alert_ids if i in latest]
+            # A label put on a site through an early alert stays with the alert concluding it.
+            anchors = [*s.alert_ids]
+            anchors += [
+                r.revises for r in members if r.revises and revised_by.get(r.revises) == r.id
+            ]
+            found = [latest[i] for i in anchors if i in latest]
             view = SiteView(
                 site_id=first.id,
                 site=s,
@@ -236,6 +264,7 @@ class FleetView:
             site_of=site_of,
             site_by_id={v.site_id: v for v in sites},
             vehicles=sorted({r.vehicle for r in rows}),
+            revised_by=revised_by,
             seq=seq,
             label_n=label_n,
         )

@@ -198,6 +198,8 @@ function alertsPage() {
         "Mark ",
         select("label", { "": "any", none: "unmarked", inspected: "inspected", confirmed_defect: "confirmed defect", false_alarm: "false alarm" }, q.get("label") || ""),
       ),
+      el("label", {}, "Stage ", select("stage", { "": "any", early: "early", final: "final", withdrawn: "withdrawn" }, q.get("stage") || "")),
+      el("label", {}, "Standing ", select("current", { "": "any", true: "standing now", false: "superseded or withdrawn" }, q.get("current") || "")),
       vehicles,
     ],
     () => {
@@ -228,7 +230,7 @@ function alertsPage() {
   async function load(reset) {
     let data;
     try {
-      data = await api("/api/alerts?" + apiParams(["kind", "vehicle", "window", "confirmed", "label", "fleet"]));
+      data = await api("/api/alerts?" + apiParams(["kind", "vehicle", "window", "confirmed", "label", "fleet", "stage", "current"]));
     } catch (e) {
       summary.textContent = `Could not load alerts: ${e.message}`;
       summary.className = "summary bad";
@@ -243,20 +245,27 @@ function alertsPage() {
       ...data.alerts.map((a) =>
         el(
           "tr",
-          { class: a.seq > fresh && fresh >= 0 ? "fresh" : null, "data-id": a.id, "data-kind": a.kind },
+          {
+            class: [a.seq > fresh && fresh >= 0 ? "fresh" : "", a.revised_by ? "superseded" : "", a.stage === "withdrawn" ? "withdrawn" : ""].join(" ").trim() || null,
+            "data-id": a.id,
+            "data-kind": a.kind,
+            "data-stage": a.stage,
+          },
           el("td", { "data-h": "Detected" }, el("a", { href: alertHref(a.id) }, fmtTime(a.detected_ns)), el("div", { class: "muted small" }, ago(a.detected_ns))),
           el("td", { "data-h": "Vehicle" }, a.vehicle, el("span", { class: "muted" }, ` ${a.side}`)),
-          el("td", { "data-h": "Kind" }, kindBadge(a.kind)),
+          el("td", { "data-h": "Kind" }, kindBadge(a.kind), " ", ...stageBadges(a)),
           el("td", { "data-h": "Score", class: "num" }, a.score.toFixed(2)),
           el("td", { "data-h": "Odometer", class: "num" }, fmtM(a.odometer_m)),
           el("td", { "data-h": "Speed", class: "num" }, `${(a.speed_mps * 3.6).toFixed(0)} km/h`),
-          el(
-            "td",
-            { "data-h": "Site" },
-            a.confirmed ? el("span", { class: "badge confirmed" }, "confirmed") : el("span", { class: "badge single" }, "1 vehicle"),
-            " ",
-            labelBadge(a.label),
-          ),
+          a.site_id === null
+            ? el("td", { "data-h": "Site", class: "muted" }, "\u2014")
+            : el(
+                "td",
+                { "data-h": "Site" },
+                a.confirmed ? el("span", { class: "badge confirmed" }, "confirmed") : el("span", { class: "badge single" }, "1 vehicle"),
+                " ",
+                labelBadge(a.label),
+              ),
         ),
       ),
     );
@@ -381,8 +390,14 @@ function alertPage(id) {
     }
     const al = a.alert;
     const extra = Object.keys(al).filter(
-      (k) => !["schema", "version", "id", "fleet", "vehicle", "side", "kind", "score", "detected_ns", "position", "speed_mps", "model_version", "threshold_version", "excerpt"].includes(k),
+      (k) => !["schema", "version", "id", "fleet", "vehicle", "side", "kind", "score", "detected_ns", "position", "speed_mps", "model_version", "threshold_version", "excerpt", "stage", "revises"].includes(k),
     );
+    // The other end of a lifecycle link, with its kind and stage when the wayside has it.
+    const related = (otherId, other) =>
+      otherId
+        ? [el("a", { href: alertHref(otherId), class: "related" }, other ? `${other.stage} ${other.kind} ${fmtTime(other.detected_ns)}` : otherId), other ? "" : el("span", { class: "muted" }, " (not received yet)")]
+        : null;
+    const STAGE_TEXT = { early: "early: first look at a large impact", final: "final", withdrawn: "withdrawn: not a defect after all" };
     const site = a.site;
     const siteBox = site
       ? el(
@@ -405,7 +420,7 @@ function alertPage(id) {
     const typed = oldNote ? oldNote.value : "";
     main.replaceChildren(
       el("p", { class: "small" }, el("a", { href: "/" }, "\u2039 all alerts")),
-      el("h1", {}, kindBadge(a.kind), ` ${a.vehicle} ${a.side} \u00b7 ${fmtM(a.odometer_m)}`),
+      el("h1", {}, kindBadge(a.kind), " ", ...stageBadges(a), ` ${a.vehicle} ${a.side} \u00b7 ${fmtM(a.odometer_m)}`),
       el(
         "div",
         { class: "detail" },
@@ -418,6 +433,9 @@ function alertPage(id) {
             ["Received", fmtTime(a.received_ns)],
             ["Fleet / vehicle", `${a.fleet} / ${a.vehicle}, ${a.side} axle box`],
             ["Kind, score", [kindBadge(a.kind), ` ${a.score.toFixed(3)}`]],
+            ["Stage", STAGE_TEXT[a.stage] || a.stage],
+            ["Revises", related(a.revises, a.revises_alert)],
+            ["Revised by", related(a.revised_by, a.revised_by_alert)],
             ["Odometer", fmtM(a.odometer_m)],
             ["Lat, lon", fmtLatLon(a.lat_deg, a.lon_deg)],
             ["Speed", `${a.speed_mps.toFixed(1)} m/s (${(a.speed_mps * 3.6).toFixed(0)} km/h)`],

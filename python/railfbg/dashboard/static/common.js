@@ -83,6 +83,19 @@ function kindBadge(kind) {
   return el("span", { class: `badge kind-${kind === "break" ? "break" : "crack"}` }, kind);
 }
 
+// An alert's place in its lifecycle (docs/alerts.md): nothing for an ordinary final alert.
+function stageBadges(a) {
+  const out = [];
+  if (a.stage === "early") out.push(el("span", { class: "badge stage-early", title: "first look at a large impact; the full classification follows" }, "early"));
+  if (a.stage === "withdrawn") out.push(el("span", { class: "badge stage-withdrawn", title: "the early alert it revises was not a defect" }, "withdrawn"));
+  if (a.revised_by) {
+    out.push(" ", el("a", { class: "badge stage-superseded", href: alertHref(a.revised_by), title: "concluded by a later alert" }, "superseded ›"));
+  } else if (a.stage === "final" && a.revises) {
+    out.push(el("a", { class: "badge stage-concludes", href: alertHref(a.revises), title: "concludes an early alert" }, "‹ concludes early"));
+  }
+  return out;
+}
+
 function labelBadge(status) {
   if (!status) return el("span", { class: "badge label-none" }, "unmarked");
   return el("span", { class: `badge label-${status}` }, STATUS_TEXT[status] || status);
