@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -10,7 +11,13 @@ import pywt
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from railfbg.detect.candidates import CandidateConfig, CandidateStream, event_features
+from railfbg.detect.candidates import (
+    Candidate,
+    CandidateConfig,
+    CandidateStream,
+    EarlyCandidate,
+    event_features,
+)
 from railfbg.detect.detector import Detector, FeatureConfig
 from railfbg.detect.features import ScaleStream
 from railfbg.detect.noise import MAD_TO_SIGMA, NoiseConfig, NoiseStream
@@ -52,6 +59,25 @@ def test_noise_level_is_the_mad_and_a_spike_does_not_move_it() -> None:
     np.testing.assert_allclose(s2[3049], sigma[3049], rtol=0.05)
 
 
+def test_noise_level_comes_from_earlier_blocks_and_holds_nothing_back() -> None:
+    rng = np.random.default_rng(3)
+    d = rng.normal(0.0, 1.0, size=(1000, 2)) * np.linspace(1.0, 3.0, 1000)[:, None]
+    cfg = NoiseConfig(block=50, history=4)
+    ns = NoiseStream(2, cfg)
+    first, _ = ns.process(d[:30])
+    assert first.shape[0] == 0 and ns.held == 30  # the first block is held until complete
+    out_d, out_s = ns.process(d[30:77])
+    assert out_d.shape[0] == 77 and ns.held == 0  # after it, every sample comes out at once
+    rest_d, rest_s = ns.process(d[77:])
+    sigma = np.vstack([out_s, rest_s])
+    np.testing.assert_array_equal(np.vstack([out_d, rest_d]), d)
+    mads = [np.median(np.abs(d[i : i + 50]), axis=0) * MAD_TO_SIGMA for i in range(0, 1000, 50)]
+    for k in range(1, 20):  # block k: the median of the (up to) 4 blocks before it
+        np.testing.assert_allclose(sigma[50 * k], np.median(mads[max(k - 4, 0) : k], axis=0))
+        np.testing.assert_array_equal(sigma[50 * k + 49], sigma[50 * k])
+    np.testing.assert_allclose(sigma[0], mads[0])
+
+
 def test_candidates_find_each_impact_where_it_is() -> None:
     rng = np.random.default_rng(1)
     x = rng.normal(0.0, 0.01, 6000)
@@ -60,17 +86,28 @@ def test_candidates_find_each_impact_where_it_is() -> None:
         x[k] += 1.0  # an impulse: 100 sigma
     cs = CandidateStream(4, FS, CandidateConfig())
     d = _details(x)
-    cands = cs.process(d) + cs.flush()
+    items = cs.process(d) + cs.flush()
+    cands = [c for c in items if isinstance(c, Candidate)]
     impacts = [c.impact for c in cands]
     for k in hits:
         assert min(abs(i - k) for i in impacts) <= 2
     assert len(cands) == len(hits)  # noise alone never reached tau (4.69 sigma) here
+    # Each candidate's early look comes before it, 20 samples after its first impact (the
+    # aligned coarse scales open the candidate ~25 samples before the impulse itself).
+    looks = [c for c in items if isinstance(c, EarlyCandidate)]
+    assert len(looks) == len(cands)
+    for look, cand in zip(looks, cands, strict=True):
+        assert items.index(look) < items.index(cand)
+        assert look.start == cand.start < look.impact
+        assert abs(look.impact - cand.impact) <= 2
+        assert -3 <= look.at - CandidateConfig().early - cand.impact <= 0  # first hit, peak
+        np.testing.assert_array_equal(look.features, cand.early_features)
 
 
 def test_noise_alone_rarely_makes_a_candidate() -> None:
     x = np.random.default_rng(2).normal(size=60_000)  # one minute at 1 kHz
     cs = CandidateStream(4, FS, CandidateConfig())
-    n = len(cs.process(_details(x)) + cs.flush())
+    n = sum(isinstance(c, Candidate) for c in cs.process(_details(x)) + cs.flush())
     # tau = sqrt(2 ln(60 fs)): about one crossing per scale per minute for Gaussian noise.
     assert cs.tau == math.sqrt(2 * math.log(60_000))
     assert n <= 8
@@ -98,26 +135,39 @@ def _event_detector() -> Detector:
     rng = np.random.default_rng(0)
     x = rng.normal(size=(300, n))
     y = np.eye(3)[rng.integers(0, 3, 300)]
-    return Detector(RBFNetwork.fit(x, y, n_hidden=12, seed=0), fc)
+    early = RBFNetwork.fit(x[::-1], y, n_hidden=8, seed=1)
+    return Detector(RBFNetwork.fit(x, y, n_hidden=12, seed=0), fc, early_network=early)
 
 
 @settings(max_examples=15, deadline=None)
-@given(cuts=st.lists(st.integers(0, 8000), max_size=6))
-def test_event_detector_streams_like_batch(cuts: list[int]) -> None:
+@given(cuts=st.lists(st.integers(0, 8000), max_size=6), early=st.booleans())
+def test_event_detector_streams_like_batch(cuts: list[int], early: bool) -> None:
     det = _event_detector()
     rng = np.random.default_rng(5)
     x = rng.normal(0.0, 0.05, 8000)
     for k in (900, 2500, 2540, 6100, 7990):
         x[k] += rng.uniform(1, 5)
-    whole = det.detect(x, FS, position=np.arange(x.size) * 0.02)
-    s = det.stream(FS)
+    whole = det.detect(x, FS, position=np.arange(x.size) * 0.02, early=early)
+    if early:  # the early events are there, and each is concluded by one final event
+        firsts = [e.candidate for e in whole if e.stage == "early"]
+        assert firsts and all(
+            sum(f.stage == "final" and f.candidate == c for f in whole) == 1 for c in firsts
+        )
+    else:
+        assert all(e.stage == "final" and e.kind != "none" for e in whole)
+    s = det.stream(FS, early)
     bounds = [0, *sorted(cuts), x.size]
     pos = np.arange(x.size) * 0.02
     parts = []
     for lo, hi in itertools.pairwise(bounds):
         parts += s.process(x[lo:hi], position=pos[lo:hi])
     parts += s.flush()
-    assert parts == whole
+
+    # The same events; positions to a nm (interpolated between other block ends).
+    def key(es: list) -> list:
+        return [dataclasses.replace(e, position_m=round(e.position_m, 9)) for e in es]
+
+    assert key(parts) == key(whole)
 
 
 def test_event_model_file_round_trip(tmp_path) -> None:
@@ -128,3 +178,7 @@ def test_event_model_file_round_trip(tmp_path) -> None:
     x = np.random.default_rng(6).normal(0.0, 0.05, 3000)
     x[1000] += 3.0
     assert back.detect(x, FS) == det.detect(x, FS)
+    assert back.detect(x, FS, 10.0, early=True) == det.detect(x, FS, 10.0, early=True)
+    assert back.early_network is not None and det.early_network is not None
+    f = np.random.default_rng(7).normal(size=(5, CandidateConfig.n_features(4)))
+    np.testing.assert_array_equal(back.early_network.predict(f), det.early_network.predict(f))

@@ -24,7 +24,7 @@ from railfbg.edge.config import (
     InterrogatorSection,
 )
 from railfbg.edge.engine import FeatureBlock
-from railfbg.edge.pipeline import FixedSpeed, Pipeline
+from railfbg.edge.pipeline import FixedSpeed, Pipeline, outcomes
 from railfbg.edge.runtime import JsonLog, Runtime
 from railfbg.ingest.capture import write_capture
 from railfbg.sim import Scenario, TrackItem, simulate
@@ -156,6 +156,57 @@ def test_an_event_on_both_rails_at_once_is_a_feature_and_one_rail_is_reported() 
     )  # fmt: skip
     n = sum(len(q.process(b)) for b in _blocks(left, right)) + len(q.flush())
     assert n >= 5
+
+
+class _BySize:
+    """Final classes by the finest scale's peak (feature 4, log10 model units): > 1.5 a break,
+    > 0.4 a crack, else none."""
+
+    n_inputs = FeatureConfig(kind="event").n_features
+
+    def predict(self, x: np.ndarray) -> np.ndarray:
+        peak = 10.0 ** np.asarray(x)[:, 4]
+        k = np.where(peak > 1.5, 2, np.where(peak > 0.4, 1, 0))
+        return np.eye(3)[k]
+
+
+def test_early_alerts_are_sent_at_once_and_concluded_once() -> None:
+    det = Detector(_BySize(), FeatureConfig(kind="event"), early_network=_AlwaysBreak())
+    rng = np.random.default_rng(1)
+    left = rng.normal(0, 0.01, 7000)
+    right = rng.normal(0, 0.01, 7000)
+    left[1000] += 5.0  # a break: early, then confirmed
+    left[3000] += 0.8  # a crack: early (the early net calls all breaks), then reclassified
+    left[4500] += 0.25  # nothing much: early, then withdrawn
+    left[6000] += 5.0
+    right[6002] += 4.5  # a joint across both rails: no early alert, and no final one
+    p = Pipeline(
+        det, fleet="f", vehicle="v", fs_hz=1000.0, columns={"left": 2, "right": 5},
+        odometry=FixedSpeed(10.0),
+    )  # fmt: skip
+    found: list[tuple[int, object]] = []
+    for i, b in enumerate(_blocks(left, right)):
+        found += [(i, d) for d in p.process(b)]
+    found += [(10**6, d) for d in p.flush()]
+    early = [(i, d) for i, d in found if d.alert.stage == "early"]
+    assert [round(d.alert.position.odometer_m) for _, d in early] == [10, 30, 45]
+    for i, d in early:
+        # Sent in the block holding the first impact + 20 ms (+ the cascade's 45 ms lag).
+        assert i * 20 <= d.event.t * 1000 + 20 + 45 + 3 < (i + 1) * 20 + 20
+    concl = {d.alert.revises: (i, d) for i, d in found if d.alert.revises is not None}
+    assert set(concl) == {d.alert.id for _, d in early}  # exactly one conclusion each
+    got = [(concl[d.alert.id][1].alert.stage, concl[d.alert.id][1].alert.kind) for _, d in early]
+    assert got == [("final", "break"), ("final", "crack"), ("withdrawn", "break")]
+    assert all(concl[d.alert.id][0] > i for i, d in early)  # conclusions come later
+    plain = [d for _, d in found if d.alert.stage == "final" and d.alert.revises is None]
+    assert plain == []  # the joint raised nothing
+    st = p.stats["left"].early
+    assert (st["sent"], st["confirmed"], st["reclassified"], st["withdrawn"]) == (3, 1, 1, 1)
+    assert st["paired"] == 1 and p.stats["right"].early["paired"] == 1
+    out = outcomes([d for _, d in found])
+    assert sorted((d.alert.kind, round(d.alert.position.odometer_m)) for d in out) == [
+        ("break", 10), ("crack", 30)
+    ]  # fmt: skip
 
 
 # -- a capture through the whole chain ---------------------------------------------------------

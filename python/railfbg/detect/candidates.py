@@ -21,6 +21,15 @@ scales; a joint or frog is a longer dip with a second impact (gap then step, win
 nose) and energy down to the coarse scales; corrugation is many regular impacts; a break is one
 large impact followed by the cut rail's ringing. The candidate's time is its largest finest-
 scale impact (where the wheel struck), which gives its position.
+
+Early look: ``early`` samples (20 ms at 1 kHz) after a candidate's first impact (the finest
+scale above ``tau``: coarse scales, aligned, rise a little before it), while the candidate is
+still open, the stream also gives an :class:`EarlyCandidate`: the same features over the span
+from the candidate's context before it to that sample. A separate network trained on exactly these (see
+railfbg.detect.training) can then call a break before the candidate closes, which is what lets
+an alert reach the wayside within the filters' delay plus a few tens of ms; the candidate's full
+classification follows when it closes. Every closed :class:`Candidate` carries its early features
+too (None if it had no impact), so training needs no second pass.
 """
 
 from __future__ import annotations
@@ -47,15 +56,18 @@ class CandidateConfig:
     max_len: int = 600
     context: int = 30
     impact_gap: int = 8
+    early: int = 20
     tau: float | None = None
     noise: NoiseConfig = field(default_factory=NoiseConfig)
 
     def __post_init__(self) -> None:
-        for name in ("hold", "max_len", "context", "impact_gap"):
+        for name in ("hold", "max_len", "context", "impact_gap", "early"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"CandidateConfig.{name} must be >= 1")
         if self.hold < self.context:
             raise ValueError("CandidateConfig.hold must be >= context (the span after an end)")
+        if self.early > self.hold:
+            raise ValueError("CandidateConfig.early must be <= hold (its span is kept until then)")
         if self.tau is not None and not (math.isfinite(self.tau) and self.tau > 0):
             raise ValueError(f"CandidateConfig.tau must be > 0, not {self.tau}")
 
@@ -74,6 +86,23 @@ class Candidate:
     features: FloatArray
     amplitude: float
     """Largest finest-scale detail over the span with its context (model units)."""
+    early_features: FloatArray | None
+    """Its :class:`EarlyCandidate`'s features (None: no finest-scale impact, no early look)."""
+
+
+@dataclass(frozen=True)
+class EarlyCandidate:
+    """An open candidate's first look (see the module doc), taken at sample ``at``: ``early``
+    samples after its first impact."""
+
+    start: int
+    at: int
+    impact: int
+    features: FloatArray
+    amplitude: float
+
+
+Item = Candidate | EarlyCandidate
 
 
 class CandidateStream:
@@ -95,6 +124,8 @@ class CandidateStream:
         self._n = 0  # samples whose noise level is known
         self._start: int | None = None
         self._last = 0  # last active sample of the open candidate
+        self._early: EarlyCandidate | None = None  # the open candidate's early look
+        self._first_hit: int | None = None  # its first finest-scale impact
 
     @property
     def undecided_from(self) -> int:
@@ -105,22 +136,34 @@ class CandidateStream:
     @property
     def lag(self) -> int:
         """Most samples a candidate can close after its last active sample."""
-        return self.config.noise.block + self.config.hold + self.config.context
+        return self._noise.held + self.config.hold + self.config.context
 
-    def process(self, d: FloatArray) -> list[Candidate]:
+    def open_candidate(self) -> tuple[int, int, float] | None:
+        """The open candidate as seen so far: (start, largest finest-scale impact sample, its
+        magnitude in model units), or None."""
+        if self._start is None:
+            return None
+        lo = self._start - self._base
+        k = int(np.argmax(self._a[lo:, 0]))
+        return self._start, self._start + k, float(self._a[lo + k, 0])
+
+    def process(self, d: FloatArray) -> list[Item]:
+        """Feed aligned details float64[n, levels]; returns the early looks taken and the
+        candidates closed, in the order they happened."""
         return self._feed(*self._noise.process(d))
 
-    def flush(self) -> list[Candidate]:
+    def flush(self) -> list[Item]:
         """End of the recording: the open candidate closes; the stream starts afresh."""
         out = self._feed(*self._noise.process(np.zeros((0, self.levels)), final=True))
-        c = self.config.context
-        out += self._feed(np.zeros((c, self.levels)), np.ones((c, self.levels)), ending=True)
+        # Quiet padding: the context after the last sample, and the early look's span.
+        pad = max(self.config.context, self.config.early + 1)
+        out += self._feed(np.zeros((pad, self.levels)), np.ones((pad, self.levels)), ending=True)
         if self._start is not None:
             out.append(self._close(self._last + 1))
         self.reset()
         return out
 
-    def _feed(self, d: FloatArray, sigma: FloatArray, ending: bool = False) -> list[Candidate]:
+    def _feed(self, d: FloatArray, sigma: FloatArray, ending: bool = False) -> list[Item]:
         a = np.abs(d)
         u = a / sigma
         self._u = np.vstack([self._u, u])
@@ -128,22 +171,42 @@ class CandidateStream:
         first = self._n
         self._n += 0 if ending else u.shape[0]
         cfg = self.config
-        out: list[Candidate] = []
-        hot = np.flatnonzero(u.max(axis=1) >= self.tau) + first
-        active: list[int] = [] if ending else [int(k) for k in hot]
-        for k in active:
+        out: list[Item] = []
+        hot = np.flatnonzero(u.max(axis=1) >= self.tau)
+        active: list[int] = [] if ending else [int(k) + first for k in hot]
+        fine: list[bool] = [] if ending else (u[hot, 0] >= self.tau).tolist()
+        for k, hit in zip(active, fine, strict=True):
+            if self._first_hit is not None and k > self._first_hit + cfg.early:
+                self._look(out)
             if self._start is not None and (
                 k - self._last > cfg.hold or k - self._start >= cfg.max_len
             ):
                 out.append(self._close(self._last + 1))
             if self._start is None:
                 self._start = k
+            if hit and self._first_hit is None:
+                self._first_hit = k
             self._last = k
         end_seen = first + u.shape[0]
+        if self._first_hit is not None and end_seen - 1 >= self._first_hit + cfg.early:
+            self._look(out)
         if self._start is not None and end_seen - 1 - self._last >= cfg.hold + cfg.context:
             out.append(self._close(self._last + 1))
         self._trim()
         return out
+
+    def _look(self, out: list[Item]) -> None:
+        """The open candidate's early look, once (its span is in the buffer: early <= hold)."""
+        if self._early is not None or self._start is None or self._first_hit is None:
+            return
+        start, c = self._start, self.config.context
+        at = self._first_hit + self.config.early
+        lo, hi = start - c - self._base, at + 1 - self._base
+        u, a = self._u[max(lo, 0) : hi], self._a[max(lo, 0) : hi]
+        impact = start + int(np.argmax(self._u[start - self._base : hi, 0]))
+        feats = event_features(u, a, self.tau, self.fs, self.config)
+        self._early = EarlyCandidate(start, at, impact, feats, float(a[:, 0].max()))
+        out.append(self._early)
 
     def _close(self, end: int) -> Candidate:
         if self._start is None:
@@ -154,7 +217,11 @@ class CandidateStream:
         u, a = self._u[max(lo, 0) : hi], self._a[max(lo, 0) : hi]
         impact = start + int(np.argmax(self._u[start - self._base : end - self._base, 0]))
         feats = event_features(u, a, self.tau, self.fs, self.config)
-        return Candidate(start, end, impact, feats, float(a[:, 0].max()))
+        if self._first_hit is not None and self._early is None:
+            raise RuntimeError("candidate closed before its early look")  # early <= hold
+        early, self._early, self._first_hit = self._early, None, None
+        ef = None if early is None else early.features
+        return Candidate(start, end, impact, feats, float(a[:, 0].max()), ef)
 
     def _trim(self) -> None:
         # Keep what an open candidate (or the next one's context) may still need.

@@ -4,9 +4,9 @@ Pipeline: resample to the model's rate (railfbg.dsp.Decimator, its group delay c
 aligned features (signal + thresholded db3 scales) -> RBF network output per sample -> hysteresis
 events. ``detect`` on a whole signal and ``stream`` on blocks give the same events.
 
-Model files are one .npz: the network's arrays and a JSON metadata string holding the format
-version, the feature configuration (rate, wavelet, levels, thresholds, input scale) and the event
-rule. Never pickle.
+Model files are one .npz: the network's arrays (and the early network's, prefixed ``early/``,
+when there is one) and a JSON metadata string holding the format version, the feature
+configuration (rate, wavelet, levels, thresholds, input scale) and the event rule. Never pickle.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from railfbg.detect.candidates import Candidate, CandidateConfig, CandidateStream
+from railfbg.detect.candidates import Candidate, CandidateConfig, CandidateStream, EarlyCandidate
 from railfbg.detect.events import Event, EventRule, EventTracker, Segment, kind_of
 from railfbg.detect.features import FeatureStream, ScaleStream, paper_rows
 from railfbg.detect.noise import NoiseConfig
@@ -139,7 +139,7 @@ class FeatureConfig:
         cascade = ScaleStream(self.wavelet, self.levels).lag
         if self.kind == "event":
             c = self.candidates
-            return cascade + c.noise.block + c.hold + c.context + c.max_len
+            return cascade + c.hold + c.context + c.max_len
         return cascade
 
     def to_dict(self) -> dict[str, Any]:
@@ -199,13 +199,17 @@ class Detector:
     features: FeatureConfig = field(default_factory=FeatureConfig)
     rule: EventRule = field(default_factory=EventRule)
     meta: dict[str, Any] = field(default_factory=dict)
+    early_network: Network | None = None
+    """The per-class network for candidates' early looks (event kind only), or None."""
 
     def __post_init__(self) -> None:
-        if self.network.n_inputs != self.features.n_features:
-            raise ValueError(
-                f"network takes {self.network.n_inputs} inputs, features give "
-                f"{self.features.n_features}"
-            )
+        for what, net in (("network", self.network), ("early network", self.early_network)):
+            if net is not None and net.n_inputs != self.features.n_features:
+                raise ValueError(
+                    f"{what} takes {net.n_inputs} inputs, features give {self.features.n_features}"
+                )
+        if self.early_network is not None and self.features.kind != "event":
+            raise ValueError("an early network needs event features (kind 'event')")
 
     @classmethod
     def load(cls, path: str | Path | None = None) -> Detector:
@@ -223,8 +227,12 @@ class Detector:
         except (KeyError, TypeError, ValueError) as exc:
             raise ModelFileError(f"{p}: bad feature or event configuration ({exc})") from None
         network = RBFNetwork.from_arrays(arrays, meta.get("network", {}), str(p))
+        early = None
+        if "early_network" in meta:
+            sub = {k[len("early/") :]: v for k, v in arrays.items() if k.startswith("early/")}
+            early = RBFNetwork.from_arrays(sub, meta["early_network"], f"{p} (early network)")
         try:
-            return cls(network, features, rule, meta.get("training", {}))
+            return cls(network, features, rule, meta.get("training", {}), early)
         except ValueError as exc:
             raise ModelFileError(f"{p}: {exc}") from None
 
@@ -232,7 +240,7 @@ class Detector:
         """Write the detector as one .npz (arrays + JSON metadata)."""
         if not isinstance(self.network, RBFNetwork):
             raise TypeError(f"only RBF detectors are saved, not {type(self.network).__name__}")
-        meta = {
+        meta: dict[str, Any] = {
             "format": FORMAT,
             "version": VERSION,
             "features": asdict(self.features),
@@ -240,12 +248,19 @@ class Detector:
             "network": self.network.meta,
             "training": self.meta,
         }
-        arrays: dict[str, Any] = {"meta_json": np.array(json.dumps(meta)), **self.network.arrays()}
+        arrays: dict[str, Any] = dict(self.network.arrays())
+        if self.early_network is not None:
+            if not isinstance(self.early_network, RBFNetwork):
+                raise TypeError("only an RBF early network is saved")
+            meta["early_network"] = self.early_network.meta
+            arrays.update({f"early/{k}": v for k, v in self.early_network.arrays().items()})
+        arrays["meta_json"] = np.array(json.dumps(meta))
         np.savez(Path(path), **arrays)
 
-    def stream(self, fs: float) -> DetectorStream:
-        """An incremental detector for blocks of acceleration sampled at ``fs`` Hz."""
-        return DetectorStream(self, fs)
+    def stream(self, fs: float, early: bool = False) -> DetectorStream:
+        """An incremental detector for blocks of acceleration sampled at ``fs`` Hz; with
+        ``early`` (and an early network), also early break events (see :class:`Event`)."""
+        return DetectorStream(self, fs, early)
 
     def detect(
         self,
@@ -253,20 +268,22 @@ class Detector:
         fs: float,
         speed: float | npt.ArrayLike | None = None,
         position: npt.ArrayLike | None = None,
+        early: bool = False,
     ) -> list[Event]:
-        """Events in vertical axle-box acceleration (m/s^2) sampled at ``fs`` Hz.
+        """Events in vertical axle-box acceleration (m/s^2) sampled at ``fs`` Hz (with
+        ``early``, the early break events too: see :meth:`stream`).
 
         ``speed`` (m/s, a constant or one value per sample; NaN where unknown) selects the
         threshold band and, integrated, gives positions; ``position`` (m per sample, from an
         odometer) gives positions directly. Without either, positions are NaN."""
-        s = self.stream(fs)
+        s = self.stream(fs, early)
         return s.process(accel, speed, position) + s.flush()
 
 
 class DetectorStream:
     """Blocks in, events out; identical to ``Detector.detect`` on the concatenated signal."""
 
-    def __init__(self, detector: Detector, fs: float) -> None:
+    def __init__(self, detector: Detector, fs: float, early: bool = False) -> None:
         fc = detector.features
         if not (np.isfinite(fs) and fs >= fc.fs):
             raise ValueError(f"the signal's rate {fs} Hz is below the model's {fc.fs} Hz")
@@ -279,6 +296,8 @@ class DetectorStream:
             CandidateStream(fc.levels, fc.fs, fc.candidates) if fc.kind == "event" else None
         )
         self._events = EventTracker(detector.rule)
+        self._early_net = detector.early_network if early else None
+        self._early_sent: set[int] = set()  # candidates (first sample) with an early event
         # Odometer (m) and speed (m/s) per input block, bounded (events are never older than
         # the feature lag plus one open event), so memory stays flat on the edge.
         self._position = 0.0
@@ -300,6 +319,14 @@ class DetectorStream:
         if self._cands is None:
             return 0.0
         return self._cands.undecided_from / self.detector.features.fs - self.delay_s
+
+    def open_candidate(self) -> tuple[float, float] | None:
+        """The open candidate's largest impact so far: (stream time s, amplitude in model
+        units), or None (no candidate open, or no candidate stage)."""
+        seen = None if self._cands is None else self._cands.open_candidate()
+        if seen is None:
+            return None
+        return seen[1] / self.detector.features.fs - self.delay_s, seen[2]
 
     @property
     def lag_s(self) -> float:
@@ -336,26 +363,38 @@ class DetectorStream:
         segs = self._events.process(self._score(rows)) + self._events.flush()
         return self._to_events(segs)
 
-    def _classify(self, cands: list[Candidate]) -> list[Event]:
-        if not cands:
-            return []
-        out = self.detector.network.predict(np.vstack([c.features for c in cands]))
-        segs = []
-        if out.ndim == 2:  # one output per class: none, crack, break
-            for c, row in zip(cands, out, strict=True):
+    def _classify(self, items: list[Candidate | EarlyCandidate]) -> list[Event]:
+        out: list[Event] = []
+        cands = [c for c in items if isinstance(c, Candidate)]
+        looks = [c for c in items if isinstance(c, EarlyCandidate)] if self._early_net else []
+        early = {}
+        if looks and self._early_net is not None:
+            pe = self._early_net.predict(np.vstack([c.features for c in looks]))
+            early = {c.start: row for c, row in zip(looks, pe, strict=True)}
+        final = {}
+        if cands:
+            pf = self.detector.network.predict(np.vstack([c.features for c in cands]))
+            final = {c.start: row for c, row in zip(cands, pf, strict=True)}
+        rule = self.detector.rule
+        for c in items:  # in the order they happened: an early look before its candidate
+            if isinstance(c, EarlyCandidate):
+                row = early.get(c.start)
+                if row is not None and int(np.argmax(row)) == CLASSES.index("break"):
+                    self._early_sent.add(c.start)
+                    s = Segment(c.start, c.at, c.impact, float(row[-1]), "break", c.amplitude)
+                    out += self._to_events([s], stage="early")
+                continue
+            row = final[c.start]
+            if row.ndim == 1:  # one output per class: none, crack, break
                 k = int(np.argmax(row))
-                if k > 0:
-                    segs.append(
-                        Segment(c.start, c.end, c.impact, float(row[k]), CLASSES[k], c.amplitude)
-                    )
-        else:
-            rule = self.detector.rule
-            segs = [
-                Segment(c.start, c.end, c.impact, float(v))
-                for c, v in zip(cands, out, strict=True)
-                if v >= rule.open_level
-            ]
-        return self._to_events(segs)
+                concludes = c.start in self._early_sent
+                self._early_sent.discard(c.start)
+                if k > 0 or concludes:
+                    s = Segment(c.start, c.end, c.impact, float(row[k]), CLASSES[k], c.amplitude)
+                    out += self._to_events([s])
+            elif float(row) >= rule.open_level:
+                out += self._to_events([Segment(c.start, c.end, c.impact, float(row))])
+        return out
 
     def _score(self, rows: FloatArray) -> FloatArray:
         if rows.shape[0] == 0:
@@ -391,7 +430,9 @@ class DetectorStream:
             p = np.broadcast_to(np.asarray(position, dtype=np.float64), (n,))
             if not np.all(np.isfinite(p)):
                 raise ValueError("position must be finite metres")
+            # The given positions are those of the first and last samples (not the block end).
             x0, x1 = float(p[0]), float(p[-1])
+            t1 = t0 + (n - 1) / self.fs
         elif v is not None:
             # Integrated speed (unknown stretches add nothing: position is then a lower bound).
             x0 = self._position
@@ -404,7 +445,7 @@ class DetectorStream:
         self._odo_x.extend((x0, x1))
         self._position = x1
 
-    def _to_events(self, segs: list[Segment]) -> list[Event]:
+    def _to_events(self, segs: list[Segment], stage: str = "final") -> list[Event]:
         fs = self.detector.features.fs
         out = []
         for s in segs:
@@ -421,6 +462,8 @@ class DetectorStream:
                     kind=s.kind or kind_of(s.score, self.detector.rule),
                     score=s.score,
                     amplitude=s.amplitude,
+                    stage=stage,
+                    candidate=s.start if self._cands is not None else -1,
                 )
             )
         return out

@@ -33,6 +33,13 @@ class Event:
     kind: str
     score: float
     amplitude: float = float("nan")
+    stage: str = "final"
+    """"early": an open candidate's first look called it a break (its conclusion follows);
+    "final": the full classification. A final event of ``kind`` "none" only ever concludes an
+    early one (what looked like a break was not a defect)."""
+    candidate: int = -1
+    """The candidate's first sample at the model rate: links an early event to its final one
+    (-1 for the per-sample detector, which has no candidates)."""
 
 
 @dataclass(frozen=True)

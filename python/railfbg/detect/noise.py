@@ -2,10 +2,12 @@
 
 Per block of ``block`` aligned samples, each scale's median absolute deviation (/0.6745, the
 Gaussian sigma it implies; details have zero mean); the level applied to a block's samples is the
-median of the last ``history`` blocks' values including its own, floored at ``sigma_floor``. It
-follows speed, payload, track quality and sensor noise without calibration, and a single event
-cannot move it (it is one block of ``history``). A block's level is known once the block is
-complete, so the stream holds back up to ``block`` samples; any chunking gives the same output.
+median of the last ``history`` completed blocks' values before it, floored at ``sigma_floor``.
+It follows speed, payload, track quality and sensor noise without calibration, and a single
+event cannot move it (it is one block of ``history``). Only the very first block is held back
+until it is complete (its own MAD is its level: there is nothing before it); after that every
+sample is returned as soon as it arrives, so the level adds no delay to a decision. Any
+chunking gives the same output.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ class NoiseConfig:
 
 
 class NoiseStream:
-    """Per-sample noise level sigma float64[m, levels] of aligned details, a block at a time."""
+    """Per-sample noise level sigma float64[m, levels] of aligned details (module doc)."""
 
     def __init__(self, levels: int, config: NoiseConfig) -> None:
         self.levels = levels
@@ -48,19 +50,48 @@ class NoiseStream:
         self.reset()
 
     def reset(self) -> None:
-        self._pending = np.zeros((0, self.levels))
+        self._block = np.zeros((self.config.block, self.levels))  # the block being filled
+        self._filled = 0
         self._mads: deque[FloatArray] = deque(maxlen=self.config.history)
+        self._level = np.zeros(self.levels)  # the level applied to the block being filled
+
+    @property
+    def held(self) -> int:
+        """Samples held back now (only while the first block is being filled)."""
+        return self._filled if not self._mads else 0
 
     def process(self, d: FloatArray, final: bool = False) -> tuple[FloatArray, FloatArray]:
-        """Feed details float64[n, levels]; returns (details, sigma) of the completed blocks
-        (with ``final``, the last partial block too)."""
-        buf = np.vstack([self._pending, d])
+        """Feed details float64[n, levels]; returns (details, sigma) of every sample whose
+        level is known (all but those of an unfinished first block; with ``final``, all)."""
         b = self.config.block
-        n_out = buf.shape[0] if final else buf.shape[0] // b * b
-        sigma = np.empty((n_out, self.levels))
-        for i in range(0, n_out, b):
-            self._mads.append(np.median(np.abs(buf[i : i + b]), axis=0) * MAD_TO_SIGMA)
-            level = np.median(np.array(self._mads), axis=0)
-            sigma[i : i + b] = np.maximum(level, self.config.sigma_floor)
-        self._pending = buf[n_out:]
-        return buf[:n_out], sigma
+        out_d: list[FloatArray] = []
+        out_s: list[FloatArray] = []
+        i = 0
+        n = d.shape[0]
+        while i < n:
+            take = min(b - self._filled, n - i)
+            part = d[i : i + take]
+            self._block[self._filled : self._filled + take] = part
+            self._filled += take
+            i += take
+            if self._mads:  # the level is that of the blocks before: known already
+                out_d.append(part)
+                out_s.append(np.broadcast_to(self._level, part.shape))
+            if self._filled == b:
+                self._complete(out_d, out_s)
+        if final and self._filled and not self._mads:
+            self._complete(out_d, out_s, self._filled)
+        if not out_d:
+            return np.zeros((0, self.levels)), np.zeros((0, self.levels))
+        return np.vstack(out_d), np.vstack(out_s)
+
+    def _complete(self, out_d: list[FloatArray], out_s: list[FloatArray], m: int = 0) -> None:
+        m = m or self.config.block
+        blk = self._block[:m]
+        first = not self._mads
+        self._mads.append(np.median(np.abs(blk), axis=0) * MAD_TO_SIGMA)
+        self._level = np.maximum(np.median(np.array(self._mads), axis=0), self.config.sigma_floor)
+        if first:  # the first block's samples take its own level (nothing came before)
+            out_d.append(blk.copy())
+            out_s.append(np.broadcast_to(self._level, blk.shape))
+        self._filled = 0

@@ -6,6 +6,10 @@ feature computed differently from how it will be computed on the car. Rows are c
 rare samples carry weight: every row with a defect target, every row within ``context_s`` of any
 item (defect or track feature: the hard negatives), and a random share of the plain rows, capped
 at ``max_rows`` overall (k-means and the Gram matrix then take seconds, not minutes).
+
+The event detector's candidates are its rows; each candidate with an impact also gives its early
+look's features (railfbg.detect.candidates), and a second network of the same design is fitted
+to those with the same labels: the early network, which calls a break 20 ms after the impact.
 """
 
 from __future__ import annotations
@@ -54,6 +58,8 @@ class TrainConfig:
     context_s: float = 0.25
     plain_share: float = 0.05
     max_rows: int = 300_000
+    early: bool = True
+    """Also fit the early network (event features only)."""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -86,7 +92,8 @@ def pass_candidates(
     scales = ScaleStream(fc.wavelet, fc.levels)
     cands = CandidateStream(fc.levels, fc.fs, fc.candidates)
     out = cands.process(scales.process(noisy)[1])
-    return out + cands.process(scales.flush()[1]) + cands.flush()
+    items = out + cands.process(scales.flush()[1]) + cands.flush()
+    return [c for c in items if isinstance(c, Candidate)]
 
 
 def _near_items(p: Pass, context_s: float) -> npt.NDArray[np.bool_]:
@@ -97,15 +104,28 @@ def _near_items(p: Pass, context_s: float) -> npt.NDArray[np.bool_]:
     return near
 
 
+@dataclass(frozen=True)
+class Rows:
+    """Training inputs ``x``, targets ``y`` and, for event features, each row's early-look
+    features (``early``, NaN rows where the candidate had no impact)."""
+
+    x: FloatArray
+    y: FloatArray
+    early: FloatArray | None
+    manifest: dict[str, Any]
+
+
 def select_rows(
     passes: Iterable[Pass],
     config: TrainConfig,
     progress: Callable[[int], None] | None = None,
-) -> tuple[FloatArray, FloatArray, dict[str, Any]]:
+) -> Rows:
     """Training inputs, targets and a manifest (passes, rows per class, the corpus hash)."""
     rng = np.random.default_rng(config.seed)
     xs: list[FloatArray] = []
     ys: list[FloatArray] = []
+    es: list[FloatArray] = []
+    nan_row = np.full(config.features.n_features, np.nan)
     digest = hashlib.sha256()
     n_pass = 0
     for p in passes:
@@ -118,6 +138,8 @@ def select_rows(
                 for c in pass_candidates(p, config.features, snr, rng):
                     xs.append(c.features[None, :])
                     ys.append(np.array([y[c.start : c.end].max()]))
+                    ef = c.early_features
+                    es.append((nan_row if ef is None else ef)[None, :])
             n_pass += 1
             if progress is not None:
                 progress(n_pass)
@@ -135,6 +157,7 @@ def select_rows(
         raise ValueError("no training passes")
     x = np.vstack(xs)
     yy = np.concatenate(ys)
+    early = np.vstack(es) if es else None
     if x.shape[0] > config.max_rows:
         # Keep every defect row if possible; thin the rest uniformly.
         pos = np.flatnonzero(yy > 0)
@@ -147,6 +170,7 @@ def select_rows(
             ]
         )
         x, yy = x[np.sort(idx)], yy[np.sort(idx)]
+        early = None if early is None else early[np.sort(idx)]
     level = yy
     if config.features.kind == "event":
         # One output per class (none, crack, break), one-hot: a classifier, not a level.
@@ -158,7 +182,7 @@ def select_rows(
         "rows_break": int(np.sum(level >= 1)),
         "corpus_sha256": digest.hexdigest(),
     }
-    return x, yy, manifest
+    return Rows(x, yy, early, manifest)
 
 
 def train(
@@ -169,16 +193,28 @@ def train(
     """A detector trained on ``passes``; reproducible from ``config.seed`` and the passes."""
     cfg = config or TrainConfig()
     t0 = time.perf_counter()
-    x, y, manifest = select_rows(passes, cfg, progress)
-    net = RBFNetwork.fit(
-        x,
-        y,
-        n_hidden=cfg.n_hidden,
-        p_nearest=cfg.p_nearest,
-        ridge=cfg.ridge,
-        seed=cfg.seed,
-        balance=cfg.balance,
-    )
+    rows = select_rows(passes, cfg, progress)
+    manifest = rows.manifest
+
+    def fit(x: FloatArray, y: FloatArray) -> RBFNetwork:
+        return RBFNetwork.fit(
+            x,
+            y,
+            n_hidden=cfg.n_hidden,
+            p_nearest=cfg.p_nearest,
+            ridge=cfg.ridge,
+            seed=cfg.seed,
+            balance=cfg.balance,
+        )
+
+    net = fit(rows.x, rows.y)
+    early = None
+    if cfg.early and rows.early is not None:
+        has = np.all(np.isfinite(rows.early), axis=1)
+        # Every class must be there for a per-class fit (a tiny corpus may lack one).
+        if has.any() and np.all(rows.y[has].sum(axis=0) > 0):
+            early = fit(rows.early[has], rows.y[has])
+            manifest["rows_early"] = int(has.sum())
     manifest["seconds"] = round(time.perf_counter() - t0, 1)
     manifest["config"] = {k: v for k, v in cfg.to_dict().items() if k not in ("features", "rule")}
-    return Detector(net, cfg.features, cfg.rule, manifest)
+    return Detector(net, cfg.features, cfg.rule, manifest, early)

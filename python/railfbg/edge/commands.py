@@ -86,7 +86,7 @@ def _run(args: argparse.Namespace) -> int:
 def _replay(args: argparse.Namespace) -> int:
     from railfbg.cli import CommandError
     from railfbg.edge.config import DetectorSection, EdgeConfig, InterrogatorSection
-    from railfbg.edge.pipeline import TrackOdometry
+    from railfbg.edge.pipeline import TrackOdometry, outcomes
     from railfbg.edge.runtime import JsonLog, Runtime
 
     odometry = None
@@ -142,8 +142,9 @@ def _replay(args: argparse.Namespace) -> int:
             "position_m": round(d.event.position_m, 2)
             if math.isfinite(d.event.position_m)
             else None,
+            "early": d.early is not None or d.alert.stage == "early",
         }
-        for d in rep.detections
+        for d in outcomes(rep.detections)
     ]
     eng = rep.engine
     summary: dict[str, Any] = {

@@ -26,7 +26,7 @@ from railfbg.alerts.collector import Collector, CollectorConfig
 from railfbg.alerts.link import LinkConfig
 from railfbg.edge.config import AlertsSection, EdgeConfig, InterrogatorSection
 from railfbg.edge.engine import FeatureBlock
-from railfbg.edge.pipeline import Detection
+from railfbg.edge.pipeline import Detection, outcomes
 from railfbg.edge.runtime import JsonLog, Runtime
 from railfbg.edge.trip import Trip, TripItem
 from railfbg.sim.interrogator import InterrogatorModel
@@ -235,7 +235,7 @@ def run_demo(
         log_file.close()
     play_report = report.get("play")
     truth: list[dict[str, Any]] = trip.truth(play_report.t0_ns if play_report else 0)["items"]
-    rows = match(truth, run.detections)
+    rows = match(truth, outcomes(run.detections))
     _print_table(rows, acked, say)
     eng = run.engine
     cpu = ((eng.get("cpu_acquire_ns") or 0) + (eng.get("cpu_dsp_ns") or 0)) / 1e9
@@ -263,9 +263,11 @@ def _print_table(rows: list[dict[str, Any]], acked: dict[str, float], say: Any) 
     )
     for r in rows:
         d: Detection | None = r["detection"]
-        lat = acked.get(d.alert.id, math.nan) - d.t_s if d else math.nan
+        # Latency to the first alert about it at the wayside: the early one when it was sent.
+        first = (d.early or d.alert) if d else None
+        lat = acked.get(first.id, math.nan) - d.t_s if d and first else math.nan
         err = "" if math.isnan(r["error_m"]) else f"{r['error_m']:+.2f}"
-        lat_s = "" if math.isnan(lat) else f"{lat:.3f}"
+        lat_s = "" if math.isnan(lat) else f"{lat:.3f}" + ("e" if d and d.early else " ")
         ok = r["truth"] == r["detected"]
         mark = "ok" if ok else ("MISSED" if r["detected"] == "none" else "WRONG")
         say(

@@ -5,6 +5,12 @@ engine's :class:`FeatureBlock` s and an :class:`Odometry`, runs one detector str
 the vertical acceleration, and turns every event into an :class:`Alert` with its absolute time,
 its odometer position, the speed, and an excerpt of the acceleration around it. ``railfbg run``,
 ``railfbg replay`` and ``railfbg demo`` all drive this same object.
+
+Early alerts: with a detector that has an early network, a candidate whose first 20 ms after its
+impact look like a break is sent at once as an alert of stage "early" (unless the other rail has
+a like impact at the same moment: a feature across both rails), and when the candidate closes
+exactly one concluding alert follows with ``revises`` = the early alert's id: stage "final" (the
+break confirmed, or a crack) or "withdrawn" (no defect, or set aside by the two-rail pairing).
 """
 
 from __future__ import annotations
@@ -105,6 +111,15 @@ class SideStats:
     invalid: int = 0
     events: dict[str, int] = field(default_factory=lambda: {"crack": 0, "break": 0})
     paired: int = 0
+    early: dict[str, int] = field(
+        default_factory=lambda: {
+            "sent": 0,  # early break alerts sent
+            "confirmed": 0,  # concluded as a break
+            "reclassified": 0,  # concluded as a crack
+            "withdrawn": 0,  # concluded as no defect or a two-rail feature
+            "paired": 0,  # not sent: the other rail had a like impact at the same moment
+        }
+    )
 
 
 @dataclass(frozen=True)
@@ -118,6 +133,19 @@ class Detection:
     """Unix time (s) of the event (the wheel at the defect)."""
     reported_s: float
     """Unix time (s) of the block end at which the detector decided."""
+    early: Alert | None = None
+    """The early alert this one concludes (``alert.revises`` is its id), if any."""
+
+
+def outcomes(found: list[Detection]) -> list[Detection]:
+    """What was detected, one per defect: final alerts (with the early alert they conclude),
+    and early alerts not concluded (yet); withdrawn ones and their early alerts drop out."""
+    concluded = {d.alert.revises for d in found if d.alert.revises is not None}
+    return [
+        d
+        for d in found
+        if d.alert.stage == "final" or (d.alert.stage == "early" and d.alert.id not in concluded)
+    ]
 
 
 def model_version(path: Path) -> str:
@@ -143,6 +171,7 @@ class Pipeline:
         history_s: float = 2.0,
         pair_window_s: float = 0.02,
         pair_ratio: float = 3.0,
+        early: bool = True,
     ) -> None:
         if not set(columns) <= set(SIDES) or not columns:
             raise ValueError(f"columns must map some of {SIDES} to engine columns: {columns}")
@@ -161,17 +190,20 @@ class Pipeline:
         self.stats = {side: SideStats() for side in self.columns}
         self.pair_window_s = float(pair_window_s)
         self.pair_ratio = float(pair_ratio)
-        # The two sides' candidates close up to one noise block apart (their ends fall in
-        # different blocks): an event waits that long, plus the window, for its partner.
-        block = detector.features.candidates.noise.block if detector.features.kind == "event" else 0
-        self.pair_hold_s = block / self.fs + self.pair_window_s
+        # An event is released as soon as the other side has decided past it (see _alone);
+        # at most it waits this long, which covers the two sides' candidates closing a few
+        # blocks apart (their ringing ends at different times).
+        self.pair_hold_s = 0.05 + self.pair_window_s
+        self.early = bool(early) and detector.early_network is not None
         self.on_detection: Callable[[Detection], None] | None = None
         self._reset_streams()
 
     def _reset_streams(self) -> None:
         self._streams: dict[str, DetectorStream] = {
-            s: self.detector.stream(self.fs) for s in self.columns
+            s: self.detector.stream(self.fs, early=self.early) for s in self.columns
         }
+        # Early alerts sent, by (side, candidate), until their conclusion.
+        self._early_sent: dict[tuple[str, int], Alert] = {}
         self._t0_ns: int | None = None  # Unix ns of the streams' first sample
         self._n = 0  # samples fed since then
         self._acc = {s: deque[float](maxlen=self._history) for s in self.columns}
@@ -209,7 +241,10 @@ class Pipeline:
             self._acc[side].extend(a.tolist())
             new += [(side, e, reported) for e in self._streams[side].process(a, speed, position)]
         self._n += n
-        return out + self._pair(new, reported, final=False)
+        # Both sides have now seen the same samples: an early look can be paired at once.
+        early = [x for x in new if x[1].stage == "early"]
+        out += [self._early(side, e, reported) for side, e, _ in early if not self._twin(side, e)]
+        return out + self._pair([x for x in new if x[1].stage != "early"], reported, final=False)
 
     def flush(self) -> list[Detection]:
         """End of the stream: the events still open."""
@@ -217,7 +252,42 @@ class Pipeline:
             return []
         end = self._t0_ns / 1e9 + self._n / self.fs
         new = [(s, e, end) for s in self.columns for e in self._streams[s].flush()]
-        return self._pair(new, end, final=True)
+        out = [self._early(s, e, end) for s, e, _ in new if e.stage == "early"]
+        return out + self._pair([x for x in new if x[1].stage != "early"], end, final=True)
+
+    def _twin(self, side: str, e: Event) -> bool:
+        """Whether the other rail has an open candidate with a like impact within the pairing
+        window of this early look (a feature across both rails: no early alert for it)."""
+        if self.pair_ratio <= 0 or len(self.columns) != 2:
+            return False
+        for o in self.columns:
+            seen = self._streams[o].open_candidate() if o != side else None
+            if seen is None or abs(seen[0] - e.t) > self.pair_window_s:
+                continue
+            hi, lo = max(seen[1], e.amplitude), min(seen[1], e.amplitude)
+            if math.isfinite(hi) and lo > 0 and hi / lo <= self.pair_ratio:
+                self.stats[side].early["paired"] += 1
+                return True
+        return False
+
+    def _early(self, side: str, e: Event, reported_s: float) -> Detection:
+        d = self._detection(side, e, reported_s, stage="early")
+        self._early_sent[(side, e.candidate)] = d.alert
+        self.stats[side].early["sent"] += 1
+        return d
+
+    def _conclude(self, side: str, e: Event, now_s: float, withdrawn: bool) -> Detection | None:
+        """The alert for a final event: ordinary, or concluding the early alert sent for its
+        candidate (None: nothing to say, a "none" event with no early alert)."""
+        early = self._early_sent.pop((side, e.candidate), None)
+        if early is None:
+            return None if withdrawn or e.kind == "none" else self._detection(side, e, now_s)
+        st = self.stats[side].early
+        if withdrawn or e.kind == "none":
+            st["withdrawn"] += 1
+            return self._detection(side, e, now_s, stage="withdrawn", early=early)
+        st["confirmed" if e.kind == early.kind else "reclassified"] += 1
+        return self._detection(side, e, now_s, early=early)
 
     def _pair(
         self, new: list[tuple[str, Event, float]], now_s: float, final: bool
@@ -227,7 +297,11 @@ class Pipeline:
 
         An event waits :attr:`pair_hold_s` for its partner. Amplitudes more than ``pair_ratio`` apart are not a pair: a break felt
         through the axle on the other wheel is much weaker there, and is still reported."""
-        pool = self._held + new
+        # A "none" event only withdraws an early alert: it is not a rail event to pair.
+        out = [
+            d for s, e, _ in new if e.kind == "none" and (d := self._conclude(s, e, now_s, True))
+        ]
+        pool = self._held + [x for x in new if x[1].kind != "none"]
         gone: set[int] = set()
         if self.pair_ratio > 0 and len(self.columns) == 2:
             for i, (si, ei, _) in enumerate(pool):
@@ -243,15 +317,17 @@ class Pipeline:
                         gone |= {i, j}
                         self.stats[si].paired += 1
                         self.stats[sj].paired += 1
-        out = []
         self._held = []
         for k, (side, e, rep) in enumerate(pool):
             if k in gone:
-                continue
-            if final or self.pair_ratio <= 0 or self._alone(side, e, now_s - rep):
-                out.append(self._detection(side, e, now_s))
+                d = self._conclude(side, e, now_s, withdrawn=True)
+            elif final or self.pair_ratio <= 0 or self._alone(side, e, now_s - rep):
+                d = self._conclude(side, e, now_s, withdrawn=False)
             else:
                 self._held.append((side, e, rep))
+                continue
+            if d is not None:
+                out.append(d)
         return out
 
     def _alone(self, side: str, e: Event, waited_s: float) -> bool:
@@ -262,10 +338,19 @@ class Pipeline:
         others = [s for s in self.columns if s != side]
         return all(self._streams[o].undecided_from_s > e.t + self.pair_window_s for o in others)
 
-    def _detection(self, side: str, e: Event, reported_s: float) -> Detection:
+    def _detection(
+        self,
+        side: str,
+        e: Event,
+        reported_s: float,
+        stage: str = "final",
+        early: Alert | None = None,
+    ) -> Detection:
         t0_ns = self._t0_ns if self._t0_ns is not None else 0
         t_ns = t0_ns + round(e.t * 1e9)
-        self.stats[side].events[e.kind] = self.stats[side].events.get(e.kind, 0) + 1
+        if stage == "final":
+            self.stats[side].events[e.kind] = self.stats[side].events.get(e.kind, 0) + 1
+        kind = early.kind if stage == "withdrawn" and early is not None else e.kind
         # The excerpt: the last samples of this side around the event, as far as they reach.
         hist = np.fromiter(self._acc[side], dtype=np.float64)
         first = self._n - hist.size  # stream index of hist[0]
@@ -282,7 +367,7 @@ class Pipeline:
             fleet=self.fleet,
             vehicle=self.vehicle,
             side=side,
-            kind=e.kind,
+            kind=kind,
             score=min(max(e.score, 0.0), 1.0) if math.isfinite(e.score) else 0.0,
             odometer_m=e.position_m if math.isfinite(e.position_m) else 0.0,
             speed_mps=self._speed_last,
@@ -290,8 +375,10 @@ class Pipeline:
             threshold_version=self.threshold_version,
             detected_ns=t_ns,
             excerpt=excerpt,
+            stage=stage,
+            revises=None if early is None else early.id,
         )
-        d = Detection(alert, side, e, t_ns / 1e9, reported_s)
+        d = Detection(alert, side, e, t_ns / 1e9, reported_s, early)
         if self.on_detection is not None:
             self.on_detection(d)
         return d

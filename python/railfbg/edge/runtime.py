@@ -228,6 +228,8 @@ class Runtime:
                 "detection",
                 side=d.side,
                 kind=d.alert.kind,
+                stage=d.alert.stage,
+                revises=d.alert.revises,
                 score=round(d.alert.score, 3),
                 odometer_m=round(d.alert.position.odometer_m, 2),
                 latency_s=round(time.time() - d.t_s, 3),
