@@ -530,3 +530,49 @@ def test_phone_layout_and_screenshots(page: Page, serve: Any, tmp_path: Path) ->
     assert all(200 < w <= 390 for w in widths), widths
     page.screenshot(out / "dashboard_phone_alert.png", 390, mobile=True)
     assert page.errors == []
+
+
+def test_early_withdrawn_and_superseded_alerts_are_marked(
+    page: Page, serve: Any, store_path: Path
+) -> None:
+    srv = serve()
+    t = time.time_ns()
+    early = new_alert("car-0200", 20000.0, stage="early", detected_ns=t)
+    final = new_alert(
+        "car-0200", 20000.3, kind="crack", revises=early.id, detected_ns=t + 200_000_000
+    )
+    early2 = new_alert("car-0201", 30000.0, stage="early", detected_ns=t + 10**9)
+    withdrawn = new_alert(
+        "car-0201", 30000.1, stage="withdrawn", revises=early2.id, detected_ns=t + 12 * 10**8
+    )
+    insert(store_path, final, early, early2, withdrawn)  # the conclusion stored first
+    page.goto(srv.url)
+    page.wait(f"{ROWS}.length === 22", what="the 18 demo alerts and the two pairs")
+
+    def row(a: Alert) -> str:
+        return f"document.querySelector('#alert-rows tr[data-id={json.dumps(a.id)}]')"
+
+    assert page.js(f"{row(early)}.querySelector('.badge.stage-early').textContent") == "early"
+    link = page.js(f"{row(early)}.querySelector('a.stage-superseded').getAttribute('href')")
+    assert link == f"/alerts/{final.id}"
+    assert page.js(f"{row(early)}.classList.contains('superseded')")
+    assert page.js(f"{row(early)}.querySelector('td[data-h=Site]').textContent") == "\u2014"
+    assert page.js(f"{row(final)}.querySelector('a.stage-concludes') !== null")
+    assert page.js(f"{row(withdrawn)}.querySelector('.badge.stage-withdrawn') !== null")
+    assert page.js(f"{row(withdrawn)}.classList.contains('withdrawn')")
+    # Two on each early alert, one on each conclusion; ordinary final alerts carry none.
+    assert page.js("document.querySelectorAll('#alert-rows [class*=stage-]').length") == 6
+    page.js(
+        "(() => { const s = document.querySelector('select[name=stage]'); s.value = 'early';"
+        " s.dispatchEvent(new Event('change', {bubbles: true})); })()"
+    )
+    page.wait(f"{ROWS}.length === 2", what="only the two early alerts")
+    assert page.js("location.search") == "?stage=early"
+    # The early alert's page says what concluded it, with a link.
+    page.goto(srv.url + f"alerts/{quote(early.id)}")
+    page.wait("document.querySelector('a.related') !== null", what="the revised-by link")
+    assert page.js("document.querySelector('a.related').getAttribute('href')") == (
+        f"/alerts/{final.id}"
+    )
+    assert "final crack" in page.js("document.querySelector('a.related').textContent")
+    assert page.errors == []
