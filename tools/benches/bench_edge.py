@@ -5,9 +5,10 @@ Figures (one JSON line each, see tools/bench):
 - Latency: a simulated trip with a rail break every 60 m (alternating rails), played by the
   simulated interrogator over UDP loopback at 1 MS/s in real time with CAN speed, through
   engine -> detector -> outbox -> zenoh -> a wayside collector in this process. Per break: the
-  time from the wheel reaching it (the interrogator's sample clock) to the collector's ack
-  arriving back at the edge (stored and acknowledged), p50 and p99, against the goal "the
-  filters' delay + 50 ms" (decimator delay + cascade delay + the candidate stage's close).
+  time from the wheel reaching it (the interrogator's sample clock) to the collector's ack of
+  the first alert about it arriving back at the edge (stored and acknowledged: the early alert
+  when one was sent), p50 and p99, against the goal "the filters' delay + 50 ms" (the
+  decimator's and the db3 cascade's delays); and the same to the concluding (final) alert.
 - Replay: the same kind of trip written as a capture, replayed by ``railfbg replay`` at max pace
   (engine + both detectors): x real time (goal >= 20x), against the Python way of the same chain
   (read_capture, Converter, Decimator, WaveletCascade, Detector in a loop).
@@ -34,6 +35,7 @@ from railfbg.alerts.collector import Collector, CollectorConfig
 from railfbg.alerts.link import LinkConfig
 from railfbg.edge.config import AlertsSection, EdgeConfig, InterrogatorSection
 from railfbg.edge.interrogator_sim import play
+from railfbg.edge.pipeline import outcomes
 from railfbg.edge.runtime import JsonLog, Runtime
 from railfbg.edge.trip import Trip, TripItem
 from railfbg.sim.interrogator import InterrogatorModel
@@ -113,34 +115,44 @@ def main() -> None:
     trip = break_trip(LENGTH)
     rt, report, acked, played = live(trip, work)
     t0 = played.t0_ns / 1e9  # type: ignore[attr-defined]
-    lat = []
-    found = 0
+    lat, final_lat = [], []
+    found = early_sent = 0
+    dets = report.detections  # type: ignore[attr-defined]
     for it in trip.items:
         t_meet = t0 + it.position / trip.speed
         near = [
             d
-            for d in report.detections  # type: ignore[attr-defined]
+            for d in dets
             if d.side == it.rail and abs(d.alert.position.odometer_m - it.position) < 3.0
         ]
-        if near:
-            found += 1
-            d = near[0]
-            if d.alert.id in acked:
-                lat.append(acked[d.alert.id] - t_meet)
-    det = rt.pipeline.detector
-    fc = det.features
+        standing = [d for d in outcomes(near) if d.alert.kind == "break"]
+        if not standing:
+            continue
+        found += 1
+        firsts = [acked[d.alert.id] for d in near if d.alert.id in acked]
+        early_sent += any(d.alert.stage == "early" for d in near)
+        if firsts:
+            lat.append(min(firsts) - t_meet)
+        if standing[0].alert.id in acked:
+            final_lat.append(acked[standing[0].alert.id] - t_meet)
+    fc = rt.pipeline.detector.features
     dec = rt.engine.info.decimator_delay / rt.engine.info.fs_out_hz  # type: ignore[union-attr]
     cascade = max(rt.engine.info.cascade_delays) / fc.fs  # type: ignore[union-attr]
-    c = fc.candidates
-    stage = (c.noise.block + c.hold + c.context) / fc.fs
-    budget = dec + cascade + stage + 0.05
-    row("edge: breaks found on the live trip", 100.0 * found / len(trip.items), "%", goal="100")
+    budget = dec + cascade + 0.05
+    goal = f"<= {budget * 1e3:.0f} (filters {1e3 * (dec + cascade):.0f} + 50)"
+    n = len(trip.items)
+    row("edge: breaks found on the live trip", 100.0 * found / n, "%", goal="100")
+    row("edge: breaks with an early alert", 100.0 * early_sent / n, "%", goal="100")
     if lat:
-        row("edge: break -> stored+acked at wayside, p50", float(np.percentile(lat, 50)) * 1e3,
-            "ms", goal=f"<= {budget * 1e3:.0f} (filters {1e3 * (budget - 0.05):.0f} + 50)",
-            larger=False)  # fmt: skip
-        row("edge: break -> stored+acked at wayside, p99", float(np.percentile(lat, 99)) * 1e3,
-            "ms", goal=f"<= {budget * 1e3:.0f}", larger=False)  # fmt: skip
+        for q in (50, 99):
+            row(f"edge: break -> first alert stored+acked at wayside, p{q}",
+                float(np.percentile(lat, q)) * 1e3, "ms", goal=goal, larger=False)  # fmt: skip
+    if final_lat:
+        row("edge: break -> concluding alert stored+acked, p99",
+            float(np.percentile(final_lat, 99)) * 1e3, "ms")  # fmt: skip
+    withdrawn = sum(d.alert.stage == "withdrawn" for d in dets)
+    row("edge: early alerts withdrawn on the trip (breaks only)", float(withdrawn), "alerts",
+        goal="0", larger=False)  # fmt: skip
     eng = report.engine  # type: ignore[attr-defined]
     cpu = ((eng["cpu_acquire_ns"] or 0) + (eng["cpu_dsp_ns"] or 0)) / 1e9
     dur = played.samples / played.sample_rate_hz  # type: ignore[attr-defined]
@@ -160,8 +172,8 @@ def main() -> None:
     )
     row("edge: faults injected (loss+reorder+dup, 1 % each) counted exactly", float(counted),
         "1 = yes", goal="1")  # fmt: skip
-    clean = {(d.side, round(d.alert.position.odometer_m)) for d in report.detections}  # type: ignore[attr-defined]
-    faulty = {(d.side, round(d.alert.position.odometer_m)) for d in rep2.detections}  # type: ignore[attr-defined]
+    clean = {(d.side, round(d.alert.position.odometer_m)) for d in outcomes(report.detections)}  # type: ignore[attr-defined]
+    faulty = {(d.side, round(d.alert.position.odometer_m)) for d in outcomes(rep2.detections)}  # type: ignore[attr-defined]
     same = len(clean & faulty) / max(len(clean), 1)
     row("edge: detections kept under 1 % faults", 100.0 * same, "% of the clean run's", goal="100")
 

@@ -6,10 +6,15 @@ score among them gives its class; its localisation error is the distance from th
 position to where the wheel meets the defect); an event within ``radius_m`` of a track feature's
 span is a false alarm on that feature; any other event is a false alarm on plain track, whose
 length is the pass's distance less the stretches around its items.
+
+A detector with an early network is also judged on its early events alone (the alerts an edge
+sends 20 ms after an impact, before the candidate closes): how many breaks get one, how many
+track features and how much plain track raise one, and how soon.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -53,6 +58,11 @@ class Outcome:
     plain_m: float
     latency_s: float
     """From the wheel meeting the defect to the detector reporting it (NaN if missed)."""
+    early_predicted: str = "none"
+    """As ``predicted``, from the early events alone ("break" or "none")."""
+    early_feature_alarm: bool = False
+    early_plain_alarms: int = 0
+    early_latency_s: float = float("nan")
 
 
 @dataclass
@@ -70,6 +80,11 @@ class Summary:
     plain_alarms_per_100km: float = float("nan")
     loc_p95_m: float = float("nan")
     latency_p99_s: float = float("nan")
+    early_break_recall: float = float("nan")
+    """Share of breaks with an early event on them."""
+    early_feature_alarms_per_1000: float = float("nan")
+    early_plain_alarms_per_100km: float = float("nan")
+    early_latency_p99_s: float = float("nan")
 
 
 def _size(item: Mapping[str, Any]) -> float:
@@ -153,7 +168,22 @@ def run(
             rng = np.random.default_rng([seed, i, k])
             noisy = add_noise(p.accel - p.accel.mean(), snr, rng)
             events, reported = streamed(detector, noisy, p.fs, p.x, block, p.speed)
-            out.append(judge(p, events, i, snr, radius_m, reported))
+            final = [(e, r) for e, r in zip(events, reported, strict=True) if e.stage == "final"]
+            final = [(e, r) for e, r in final if e.kind != "none"]  # "none" only concludes
+            o = judge(p, [e for e, _ in final], i, snr, radius_m, [r for _, r in final])
+            if detector.early_network is not None:
+                early = [
+                    (e, r) for e, r in zip(events, reported, strict=True) if e.stage == "early"
+                ]
+                eo = judge(p, [e for e, _ in early], i, snr, radius_m, [r for _, r in early])
+                o = dataclasses.replace(
+                    o,
+                    early_predicted=eo.predicted,
+                    early_feature_alarm=eo.feature_alarm,
+                    early_plain_alarms=eo.plain_alarms,
+                    early_latency_s=eo.latency_s,
+                )
+            out.append(o)
         if progress is not None:
             progress(i + 1)
     return out
@@ -168,8 +198,9 @@ def streamed(
     speed: float | None = None,
 ) -> tuple[list[Event], list[float]]:
     """Events of a signal fed in blocks (positions ``x`` in m per sample, ``speed`` m/s), and
-    the time (s, end of the block) each came out."""
-    stream = detector.stream(fs)
+    the time (s, end of the block) each came out; the early events too when the detector has
+    an early network."""
+    stream = detector.stream(fs, early=detector.early_network is not None)
     events: list[Event] = []
     reported: list[float] = []
     for i in range(0, accel.size, block):
@@ -208,6 +239,20 @@ def summarise(outcomes: Sequence[Outcome]) -> Summary:
     lat = np.array([o.latency_s for o in outcomes if math.isfinite(o.latency_s)])
     if lat.size:
         s.latency_p99_s = float(np.percentile(lat, 99))
+    breaks = [o for o in outcomes if o.truth == "break"]
+    if breaks:
+        s.early_break_recall = sum(o.early_predicted == "break" for o in breaks) / len(breaks)
+    if s.features:
+        s.early_feature_alarms_per_1000 = (
+            1000.0 * sum(o.early_feature_alarm for o in with_feature) / s.features
+        )
+    if s.plain_km > 0:
+        s.early_plain_alarms_per_100km = (
+            100.0 * sum(o.early_plain_alarms for o in outcomes) / s.plain_km
+        )
+    elat = np.array([o.early_latency_s for o in outcomes if math.isfinite(o.early_latency_s)])
+    if elat.size:
+        s.early_latency_p99_s = float(np.percentile(elat, 99))
     return s
 
 

@@ -86,6 +86,26 @@ def write(
                 f"| {_num(s.plain_alarms_per_100km, '.0f')} | {_num(s.loc_p95_m)} "
                 f"| {_num(s.latency_p99_s, '.3f')} |"
             )
+    early_by_snr = by_snr(first)
+    if any(math.isfinite(s.early_break_recall) for s in early_by_snr.values()):
+        lines += [
+            "",
+            f"## Early alerts ({main})",
+            "",
+            "The early events alone: what the edge sends 20 ms after an impact, before the "
+            "candidate closes (each is concluded later: confirmed, reclassified or withdrawn).",
+            "",
+            "| SNR | breaks with an early alert | early alarms / 1000 features "
+            "| early alarms / 100 km plain | early latency p99 (s) |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        for snr, s in early_by_snr.items():
+            lines.append(
+                f"| {snr:g} | {_pct(s.early_break_recall)} "
+                f"| {_num(s.early_feature_alarms_per_1000, '.0f')} "
+                f"| {_num(s.early_plain_alarms_per_100km, '.0f')} "
+                f"| {_num(s.early_latency_p99_s, '.3f')} |"
+            )
     lines += ["", f"## Confusion ({main}, all SNRs; rows truth, columns detected)", ""]
     conf = summarise(first).confusion
     lines += ["| | " + " | ".join(CLASSES) + " |", "| --- |" + " --- |" * len(CLASSES)]

@@ -274,6 +274,10 @@ def _print_table(rows: list[dict[str, Any]], acked: dict[str, float], say: Any) 
             f"  {r['item']:15} {r['rail']:6} {r['position_m']:8.1f} {r['truth']:6} "
             f"{r['detected']:9} {r['side']:6} {err:>9} {lat_s:>11}  {mark}"
         )
+    say(
+        "  latency: the wheel at the item to the first alert about it acknowledged by the "
+        "wayside; e = an early alert (20 ms after the impact; its conclusion followed)"
+    )
 
 
 def _plots(
