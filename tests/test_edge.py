@@ -16,6 +16,7 @@ import pytest
 
 from railfbg.alerts.collector import Collector, CollectorConfig
 from railfbg.alerts.link import LinkConfig
+from railfbg.alerts.store import HistoryFilter
 from railfbg.detect.detector import Detector, FeatureConfig
 from railfbg.edge.config import (
     AlertsSection,
@@ -277,6 +278,18 @@ def test_capture_to_wayside_collector(break_capture: tuple[Path, Path], tmp_path
         assert min(abs(d.alert.position.odometer_m - 4.0) for d in breaks) < 0.5
         time.sleep(0.3)
         assert set(collector.store.ids()) == {d.alert.id for d in rep.detections}
+        # The break went out early and was concluded once; the wayside links the two and its
+        # current view holds the conclusion only.
+        early = [d for d in breaks if d.alert.stage == "early"]
+        assert len(early) == 1
+        concl = [d for d in rep.detections if d.alert.revises == early[0].alert.id]
+        assert len(concl) == 1 and concl[0].alert.stage == "final"
+        assert concl[0].reported_s > early[0].reported_s
+        rows = {h.alert.id: h for h in collector.store.history(HistoryFilter())}
+        assert rows[early[0].alert.id].revised_by == concl[0].alert.id
+        now = collector.store.history(HistoryFilter(current=True))
+        assert early[0].alert.id not in {h.alert.id for h in now}
+        assert concl[0].alert.id in {h.alert.id for h in now}
         assert rep.engine["samples"] == round(1.2 * FS_IN) and rep.engine["gaps"] == 0
         events = [json.loads(s)["event"] for s in lines]
         assert events[0] == "started" and events[-1] == "stopped" and "detection" in events
