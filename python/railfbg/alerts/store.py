@@ -65,9 +65,12 @@ _COLUMNS = (
 )
 # The alert (of the same fleet and vehicle: one car cannot conclude another's) concluding the
 # row ``a``; the earliest if a sender ever sent two, so the answer does not depend on arrival.
+# The unary "+" keeps SQLite off the (vehicle, detected_ns) index, which it would otherwise pick
+# for the ORDER BY and then scan all of the vehicle's rows for each row (~1 ms a row at 10 000
+# alerts instead of ~1 us through the revises index).
 _REVISED_BY = (
-    "(SELECT c.id FROM alerts AS c WHERE c.revises = a.id AND c.fleet = a.fleet "
-    "AND c.vehicle = a.vehicle ORDER BY c.detected_ns, c.id LIMIT 1)"
+    "(SELECT c.id FROM alerts AS c WHERE c.revises = a.id AND +c.fleet = a.fleet "
+    "AND +c.vehicle = a.vehicle ORDER BY +c.detected_ns, c.id LIMIT 1)"
 )
 
 # Only the latest rejections are kept in detail (counts by reason are kept forever in memory and
@@ -158,7 +161,7 @@ class HistoryFilter:
         if self.current and lifecycle:
             clauses.append(
                 "a.stage != 'withdrawn' AND NOT EXISTS (SELECT 1 FROM alerts AS c "
-                "WHERE c.revises = a.id AND c.fleet = a.fleet AND c.vehicle = a.vehicle)"
+                "WHERE c.revises = a.id AND +c.fleet = a.fleet AND +c.vehicle = a.vehicle)"
             )
         for col, op, val in (
             ("fleet", "=", self.fleet),
