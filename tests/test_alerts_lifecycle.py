@@ -196,3 +196,25 @@ def test_a_version_1_file_is_readable_as_it_is_and_migrated_in_place(tmp_path: P
     store.close()
     # Opening it again finds nothing left to migrate.
     AlertStore(db).close()
+
+
+def test_conclusions_are_looked_up_through_the_revises_index(tmp_path: Path) -> None:
+    # SQLite would rather take the (vehicle, detected_ns) index for the ORDER BY and scan every
+    # row of the vehicle for every row read: the query plan must name the revises index.
+    from railfbg.alerts.store import _REVISED_BY
+
+    store = AlertStore(tmp_path / "plan.db")
+    many = [alert(f"n{i}", 10.0 + i, odo=2000.0 + i, vehicle=f"v{i % 3}") for i in range(600)]
+    store.insert([EARLY, FINAL, OTHER, *many])
+    store.close()
+    con = sqlite3.connect(tmp_path / "plan.db")
+    con.execute("ANALYZE")  # with statistics too (an administrator may have run it)
+    where, args = HistoryFilter(current=True, vehicle="v1").where()
+    for sql, bound in (
+        (f"SELECT {_REVISED_BY} FROM alerts AS a", []),
+        (f"SELECT a.id FROM alerts AS a{where}", args),
+    ):
+        plan = [r[3] for r in con.execute("EXPLAIN QUERY PLAN " + sql, bound)]
+        searches = [p for p in plan if p.startswith("SEARCH c")]
+        assert searches and all("alerts_revises" in p for p in searches), plan
+    con.close()
