@@ -135,3 +135,24 @@ def test_a_killed_worker_costs_only_its_shard_and_a_rerun_runs_it(tmp_path: Path
     assert m["n_failed"] == 0 and m["shards"]["shard_00000.npz"]["done"]
     assert (out / "shard_00001.npz").stat().st_mtime_ns == stamp
     assert len(list(read_passes(out))) == 4
+
+
+def test_a_submitter_reports_a_lost_shard_and_old_style_results(tmp_path: Path) -> None:
+    # What a remote scheduler (dask_submitter) yields: a lost shard, and (path, n) results of
+    # submitters written before failures were recorded.
+    from railfbg.sim.sweep import ShardLost, run_shard
+
+    short = {"track_length": 6.0, "start_position": 2.0, "duration": 0.03}
+    sweep = Sweep([short, short, short], 1)
+
+    def submit(todo: list[Any]) -> Any:
+        path, n, _ = run_shard(*todo[0])
+        yield path, n
+        yield ShardLost(todo[1][1], "KilledWorker: worker tcp://10.0.0.7 died")
+        yield run_shard(*todo[2])
+
+    m = run_sweep(sweep, tmp_path, submit=submit)
+    assert [m["shards"][f"shard_{k:05d}.npz"]["done"] for k in range(3)] == [True, False, True]
+    assert m["shards"]["shard_00001.npz"]["error"].startswith("KilledWorker")
+    assert m["n_failed"] == 1
+    assert "1 passes failed in 1 shards" in summary(m, tmp_path)
