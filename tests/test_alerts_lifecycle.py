@@ -218,3 +218,28 @@ def test_conclusions_are_looked_up_through_the_revises_index(tmp_path: Path) -> 
         searches = [p for p in plan if p.startswith("SEARCH c")]
         assert searches and all("alerts_revises" in p for p in searches), plan
     con.close()
+
+
+def test_alerts_command_lists_stages_and_builds_sites_from_standing_alerts(tmp_path: Path) -> None:
+    import json
+    import subprocess
+    import sys
+
+    db = tmp_path / "wayside.sqlite"
+    store = AlertStore(db)
+    far = alert("e2", 1.0, stage="early", odo=5000.0)
+    store.insert([EARLY, FINAL, far, alert("w2", 1.2, stage="withdrawn", revises="e2", odo=5000.0)])
+    store.close()
+
+    def cli(*args: str) -> str:
+        r = subprocess.run(
+            [sys.executable, "-m", "railfbg.cli", "alerts", "--db", str(db), *args],
+            capture_output=True, text=True, check=True,
+        )  # fmt: skip
+        return r.stdout
+
+    sites = [json.loads(line) for line in cli("--sites", "--json").splitlines()]
+    # The early break at 1000 m was concluded as a crack; the one at 5000 m was withdrawn.
+    assert [(round(s["odometer_m"]), s["kind"], s["alerts"]) for s in sites] == [(1000, "crack", 1)]
+    table = cli()
+    assert "stage" in table.splitlines()[0] and "withdrawn" in table and "early" in table

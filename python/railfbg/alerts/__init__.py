@@ -9,11 +9,12 @@ from railfbg.alerts.collector import Collector, CollectorConfig, CollectorStats
 from railfbg.alerts.link import LinkConfig
 from railfbg.alerts.outbox import Outbox
 from railfbg.alerts.publisher import Publisher, PublisherConfig
-from railfbg.alerts.schema import Alert, AlertError, Excerpt, Position, parse_alert
+from railfbg.alerts.schema import STAGES, Alert, AlertError, Excerpt, Position, parse_alert
 from railfbg.alerts.sites import Site, group_sites
-from railfbg.alerts.store import AlertStore, HistoryFilter
+from railfbg.alerts.store import AlertStore, HistoryFilter, StoredAlert
 
 __all__ = [
+    "STAGES",
     "Alert",
     "AlertError",
     "AlertStore",
@@ -28,6 +29,7 @@ __all__ = [
     "Publisher",
     "PublisherConfig",
     "Site",
+    "StoredAlert",
     "group_sites",
     "parse_alert",
 ]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import signal
 import sys
@@ -256,9 +257,10 @@ def cmd_alerts(args: argparse.Namespace) -> int:
         return 0
     if store is not None:
         alerts = store.query(flt)
-        sites = (
-            [asdict(s) for s in group_sites(alerts, radius_m=args.radius_m)] if args.sites else []
-        )
+        # Sites from the alerts that stand (a concluded early alert is replaced by its
+        # conclusion, a withdrawn one adds nothing), as the collector builds them.
+        standing = store.query(dataclasses.replace(flt, current=True)) if args.sites else []
+        sites = [asdict(s) for s in group_sites(standing, radius_m=args.radius_m)]
         store.close()
     elif args.sites:
         sites = _remote(args, "railfbg/sites")
@@ -314,6 +316,7 @@ def cmd_alerts(args: argparse.Namespace) -> int:
                 a.vehicle,
                 a.side,
                 a.kind,
+                a.stage,
                 f"{a.score:.2f}",
                 f"{a.position.odometer_m:.1f}",
                 f"{a.speed_mps:.1f}",
@@ -321,6 +324,17 @@ def cmd_alerts(args: argparse.Namespace) -> int:
             ]
             for a in alerts
         ],
-        ["detected", "fleet", "vehicle", "side", "kind", "score", "odometer_m", "speed_mps", "id"],
+        [
+            "detected",
+            "fleet",
+            "vehicle",
+            "side",
+            "kind",
+            "stage",
+            "score",
+            "odometer_m",
+            "speed_mps",
+            "id",
+        ],
     )
     return 0
