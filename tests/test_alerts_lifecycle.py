@@ -6,12 +6,14 @@ same answers.
 
 from __future__ import annotations
 
+import functools
 import sqlite3
 from pathlib import Path
 
 import pytest
 
 from alerts_helpers.legacy import old_database
+from alerts_helpers.lifecycle import staged_alert
 from railfbg.alerts import Alert, AlertStore, HistoryFilter, group_sites
 from railfbg.alerts.sites import conclusions, standing
 
@@ -19,32 +21,7 @@ S = 1_000_000_000
 T0 = 1_765_000_000 * S
 
 
-def alert(
-    alert_id: str,
-    t_s: float,
-    *,
-    stage: str = "final",
-    revises: str | None = None,
-    kind: str = "break",
-    vehicle: str = "v1",
-    odo: float = 1000.0,
-    score: float = 0.9,
-) -> Alert:
-    return Alert.new(
-        fleet="f1",
-        vehicle=vehicle,
-        side="left",
-        kind=kind,
-        score=score,
-        odometer_m=odo,
-        speed_mps=20.0,
-        model_version="m",
-        threshold_version="t",
-        detected_ns=int(T0 + t_s * S),
-        alert_id=alert_id,
-        stage=stage,
-        revises=revises,
-    )
+alert = functools.partial(staged_alert, t0_ns=T0, vehicle="v1")
 
 
 def revised_by(store: AlertStore, flt: HistoryFilter | None = None) -> dict[str, str | None]:

@@ -6,6 +6,7 @@ collector would fill it; early alert and conclusion are stored in both orders.
 
 from __future__ import annotations
 
+import functools
 import json
 import urllib.error
 import urllib.request
@@ -17,37 +18,14 @@ from urllib.parse import quote
 import pytest
 
 from alerts_helpers.legacy import old_database
+from alerts_helpers.lifecycle import staged_alert
 from railfbg.alerts import Alert, AlertStore
 from railfbg.dashboard import DashboardConfig, DashboardServer
 
 NOW = 1_797_000_000_000_000_000  # UTC ns
 
 
-def alert(
-    alert_id: str,
-    t_s: float,
-    *,
-    stage: str = "final",
-    revises: str | None = None,
-    kind: str = "break",
-    vehicle: str = "car-1",
-    odo: float = 1000.0,
-) -> Alert:
-    return Alert.new(
-        fleet="f1",
-        vehicle=vehicle,
-        side="left",
-        kind=kind,
-        score=0.9,
-        odometer_m=odo,
-        speed_mps=20.0,
-        model_version="rbf-1",
-        threshold_version="thr-1",
-        detected_ns=NOW + int(t_s * 1e9),
-        alert_id=alert_id,
-        stage=stage,
-        revises=revises,
-    )
+alert = functools.partial(staged_alert, t0_ns=NOW, vehicle="car-1")
 
 
 EARLY = alert("e1", 0.0, stage="early")
