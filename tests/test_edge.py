@@ -85,6 +85,7 @@ def test_config_loads_and_resolves_paths(tmp_path: Path) -> None:
         (('mode = "peer"', 'mode = "peer"\ncolour = "red"'), "alerts.link.colour"),
         (('mode = "peer"', 'mode = "sideways"'), "alerts.link"),
         (("[speed]", "[detector]\nleft_column = -1\n[speed]"), "detector.left_column"),
+        (("[speed]", "[detector]\nearly_alerts = 1\n[speed]"), "detector.early_alerts"),
         (("[speed]", "[vehicle_can]\ninterface = 3\n[speed]"), "interface"),
         (("[speed]", "[nonsense]\n[speed]"), "nonsense"),
     ],

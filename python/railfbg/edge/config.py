@@ -17,6 +17,7 @@ Example (every table but ``[interrogator]`` and ``[alerts]`` is optional)::
     left_column = 2                        # engine columns: set 0 x, y, z, set 1 x, y, z
     right_column = 5
     excerpt_s = 0.5                        # acceleration sent with each alert
+    early_alerts = true                    # a break's alert 20 ms after the impact, concluded later
 
     [vehicle_can]                          # railfbg.vehicle.VehicleConfig; absent: no CAN
     interface = "socketcan"
@@ -78,6 +79,7 @@ class DetectorSection:
     left_column: int = 2
     right_column: int = 5
     excerpt_s: float = 0.5
+    early_alerts: bool = True
 
 
 @dataclass(frozen=True)
@@ -182,6 +184,8 @@ class EdgeConfig:
             raise fail(
                 "detector.excerpt_s", f"{ex!r} must be 0..1 s (an alert holds <= 1024 samples)"
             )
+        if not isinstance(rd.get("early_alerts", True), bool):
+            raise fail("detector.early_alerts", f"{rd['early_alerts']!r} must be true or false")
         if rd.get("model", "default") != "default":
             rd["model"] = str(path("detector.model", rd["model"]))
         detector = DetectorSection(**rd)

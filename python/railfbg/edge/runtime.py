@@ -119,6 +119,7 @@ class Runtime:
             odometry=odometry,
             model_version=version,
             excerpt_s=dc.excerpt_s,
+            early=dc.early_alerts,
         )
         self.publisher: Publisher | None = None
         self.engine: Engine | None = None
