@@ -7,7 +7,8 @@ Figures (one JSON line each, see tools/bench):
 - passes per hour of the 2 s pass on one core;
 - `run_sweep` over 40 such passes on all cores and in one process (wall clock, so it shrinks
   when other work shares the machine: the load average is printed beside it), and what the
-  cores would do if idle, from the CPU time one shard costs.
+  cores would do if idle, from the CPU time one shard costs; the CPU time a pass costs in the
+  pool's workers against that; and a sweep of the default 50-pass shards, one per core.
 Baseline, in the same run: scipy.integrate.solve_ivp (RK45, the naive way; BDF with a
 finite-difference Jacobian is slower still: the consistent mass matrix makes M^-1 K dense) on
 the very same equations (same mesh, pads, ballast, Hertz contact, vehicle), the whole rail
@@ -175,21 +176,29 @@ def baseline_solve_ivp(scenario: Scenario, seconds: float) -> tuple[float, float
     return wall, diff
 
 
-def sweep_rate(workers: int, n: int = 40) -> float:
-    """2 s passes per second through `run_sweep` (process pool, one shard per pass), start-up
-    included (each worker pays ~1 s of imports and numba cache loading, so few passes
-    understate the steady rate)."""
+def sweep_rate(workers: int, n: int = 40, per_shard: int = 1) -> tuple[float, float]:
+    """2 s passes per second through `run_sweep` (process pool, ``per_shard`` passes a shard),
+    pool start-up included, and the CPU seconds a pass cost in the workers (RUSAGE_CHILDREN;
+    the process's own with one worker), which against the in-process shard's CPU time shows
+    what running beside another worker costs."""
+    import resource
     import tempfile
 
     from railfbg.sim.sweep import Sweep, run_sweep
 
     base = freight_pass().to_dict()
-    sweep = Sweep.from_dict({"base": base, "passes_per_shard": 1,
+    sweep = Sweep.from_dict({"base": base, "passes_per_shard": per_shard,
                              "random": {"n": n, "seed": 1, "speed": [20.0, 25.0]}})  # fmt: skip
+
+    def cpu() -> float:
+        own = resource.getrusage(resource.RUSAGE_SELF)
+        kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
     with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), cpu()
         run_sweep(sweep, tmp, workers=workers)
-        return n / (time.perf_counter() - t0)
+        return n / (time.perf_counter() - t0), (cpu() - c0) / n
 
 
 def main() -> None:
@@ -215,9 +224,15 @@ def main() -> None:
     shard = shard_cpu_seconds()
     row(f"sim: sweep on {cores} idle cores, from the CPU time of a 1-pass shard", cores / shard,
         "passes/s", "", None, ">= 20 passes/s")  # fmt: skip
-    par, seq = sweep_rate(cores), sweep_rate(1)
+    (par, par_cpu), (seq, _) = sweep_rate(cores), sweep_rate(1)
     row(f"sim: sweep, 2 s passes per second on {cores} cores", par, "passes/s",
         "the same sweep in one process", seq, ">= 20 passes/s")  # fmt: skip
+    row(f"sim: sweep on {cores} cores, CPU a pass in the workers", par_cpu * 1e3, "ms",
+        "a 1-pass shard alone in one process", shard * 1e3, "<= 100 ms (20 passes/s on 2 cores)",
+        larger=False)  # fmt: skip
+    big, _ = sweep_rate(cores, n=50 * cores, per_shard=50)
+    row(f"sim: sweep, 50 passes a shard (the default), passes per second on {cores} cores", big,
+        "passes/s", "one pass a shard", par, ">= 20 passes/s")  # fmt: skip
     row("sim: load average (1 min) around these figures", max(load0, os.getloadavg()[0]),
         "runnable tasks", "", None, f"{cores} cores; above that the wall figures shrink")  # fmt: skip
     row("sim: solve_ivp vs fast solver, max wheel displacement gap", diff * 1e6, "um",

@@ -5,6 +5,7 @@ Matrices are lower bands, ``w[d, i] = A[i, i - d]`` for ``d <= BAND``.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from typing import Any, TypeVar, cast
 
@@ -33,21 +34,40 @@ def jit(func: F) -> F:
     return cast(F, _njit(cache=True)(func))
 
 
+def jit_fma(func: F) -> F:
+    """:func:`jit` that lets LLVM fuse a multiply and the add that takes it into one FMA
+    (fast-math flag ``contract`` only: no reassociation, no assumptions about NaN or inf, so
+    an operation order written for a short critical path stays as written). Used on the
+    integrator's hot path: about 3 % per step (in-process A/B on the freight pass), and the
+    answers move at round-off (3e-11 of the peak on the bench's passes). FMA is in every x86-64
+    core since Haswell and in every ARM64 core; where it is missing LLVM keeps mul + add.
+
+    numba's disk cache is keyed on the function's bytecode, not on these flags: a module
+    switched between the two decorators must change (its file stamp) for the cache to
+    recompile it, which editing the decorator does."""
+    if os.environ.get("RAILFBG_SIM_NO_FMA"):  # A/B measurements and bit-level comparisons
+        return cast(F, _njit(cache=False)(func))
+    return cast(F, _njit(cache=True, fastmath={"contract"})(func))
+
+
 __all__ = [
     "BAND",
     "band_matvec_rows",
+    "band_matvec_sub_rows",
     "jit",
+    "jit_fma",
     "ldl_factor",
     "ldl_solve",
     "ldl_solve_dinv",
     "ldl_solve_dinv4",
+    "ldl_solve_dinv_into",
 ]
 
 
 BAND = 4
 
 
-@jit
+@jit_fma
 def ldl_factor(w: Any, m: int) -> None:  # pragma: no cover - compiled
     """In-place banded LDL^T of the m x m lower band ``w[d, i] = A[i, i-d]``.
 
@@ -73,7 +93,7 @@ def ldl_factor(w: Any, m: int) -> None:  # pragma: no cover - compiled
             w[i - j, i] = s * inv
 
 
-@jit
+@jit_fma
 def ldl_solve(w: Any, m: int, b: Any) -> None:  # pragma: no cover - compiled
     """Solve in place with the factor from :func:`ldl_factor`."""
     p = BAND
@@ -89,7 +109,7 @@ def ldl_solve(w: Any, m: int, b: Any) -> None:  # pragma: no cover - compiled
     _backward(w, m, b)
 
 
-@jit
+@jit_fma
 def ldl_solve_dinv(w: Any, dinv: Any, m: int, b: Any) -> None:  # pragma: no cover - compiled
     """:func:`ldl_solve` with the pivots' inverses ``dinv`` given (a multiply, not a division,
     per row: the kernel keeps them for its convergence estimate anyway)."""
@@ -106,7 +126,34 @@ def ldl_solve_dinv(w: Any, dinv: Any, m: int, b: Any) -> None:  # pragma: no cov
     _backward(w, m, b)
 
 
-@jit
+@jit_fma
+def ldl_solve_dinv_into(w: Any, dinv: Any, m: int, src: Any, b: Any) -> None:  # pragma: no cover
+    """:func:`ldl_solve_dinv` of the right-hand side ``src[:m]`` into ``b`` (``src`` is left as
+    it is): the copy is the forward pass's first read, and the pivots' scaling is the backward
+    pass's (each row's arithmetic as in :func:`ldl_solve_dinv`, without two passes over m)."""
+    p = BAND
+    head = min(p, m)
+    for i in range(head):
+        s = src[i]
+        for k in range(i):
+            s -= w[i - k, i] * b[k]
+        b[i] = s
+    for i in range(head, m):
+        ready = src[i] - w[4, i] * b[i - 4] - w[3, i] * b[i - 3] - w[2, i] * b[i - 2]
+        b[i] = ready - w[1, i] * b[i - 1]
+    tail = max(m - p, 0)
+    for i in range(m - 1, tail - 1, -1):
+        s = b[i] * dinv[i]
+        for k in range(i + 1, m):
+            s -= w[k - i, k] * b[k]
+        b[i] = s
+    for i in range(tail - 1, -1, -1):
+        bi = b[i] * dinv[i]
+        ready = bi - w[4, i + 4] * b[i + 4] - w[3, i + 3] * b[i + 3] - w[2, i + 2] * b[i + 2]
+        b[i] = ready - w[1, i + 1] * b[i + 1]
+
+
+@jit_fma
 def _forward_interior(w: Any, m: int, b: Any) -> None:  # pragma: no cover - compiled
     # The substitution is a chain of dependent rows (latency-bound), written out for BAND = 4
     # and ordered so that only the last multiply-subtract waits for the row just solved: the
@@ -117,7 +164,7 @@ def _forward_interior(w: Any, m: int, b: Any) -> None:  # pragma: no cover - com
         b[i] = ready - w[1, i] * b[i - 1]
 
 
-@jit
+@jit_fma
 def _backward(w: Any, m: int, b: Any) -> None:  # pragma: no cover - compiled
     p = BAND
     tail = max(m - p, 0)
@@ -131,7 +178,7 @@ def _backward(w: Any, m: int, b: Any) -> None:  # pragma: no cover - compiled
         b[i] = ready - w[1, i + 1] * b[i + 1]
 
 
-@jit
+@jit_fma
 def band_matvec_rows(band: Any, x: Any, lo: int, hi: int, out: Any) -> None:  # pragma: no cover
     """out[i - lo] = (A x)[i] for rows lo <= i < hi of the symmetric banded A."""
     n = band.shape[1]
@@ -146,7 +193,23 @@ def band_matvec_rows(band: Any, x: Any, lo: int, hi: int, out: Any) -> None:  # 
         out[i - lo] = s
 
 
-@jit
+@jit_fma
+def band_matvec_sub_rows(band: Any, x: Any, lo: int, hi: int, out: Any) -> None:  # pragma: no cover
+    """out[i - lo] -= (A x)[i] for rows lo <= i < hi (each row's sum as in
+    :func:`band_matvec_rows`, subtracted where it is formed: no second pass)."""
+    n = band.shape[1]
+    p = BAND
+    for i in range(lo, hi):
+        s = band[0, i] * x[i]
+        for d in range(1, p + 1):
+            if i - d >= 0:
+                s += band[d, i] * x[i - d]
+            if i + d < n:
+                s += band[d, i + d] * x[i + d]
+        out[i - lo] -= s
+
+
+@jit_fma
 def ldl_solve_dinv4(w: Any, dinv: Any, m: int, b: Any) -> None:  # pragma: no cover - compiled
     """:func:`ldl_solve_dinv` on the four right-hand sides ``b[0..3]`` (rows of a (4, n) array)
     at once: each is the same chain of operations as a single solve (bit-identical results),

@@ -12,12 +12,12 @@ from typing import Any
 
 import numpy as np
 
-from railfbg.sim.banded import jit
+from railfbg.sim.banded import jit_fma
 
 __all__ = ["contacts", "contacts_nsh", "locate", "rail_under", "rail_under_nsh", "shape"]
 
 
-@jit
+@jit_fma
 def locate(seg_x: Any, seg_elem: Any, elem_x0: Any, elem_len: Any, s: int, xq: float) -> Any:
     """Element index and local coordinate xi of the point xq, clamped into segment s."""
     e0 = seg_elem[s, 0]
@@ -35,7 +35,7 @@ def locate(seg_x: Any, seg_elem: Any, elem_x0: Any, elem_len: Any, s: int, xq: f
     return lo, min(max(xi, 0.0), 1.0), x
 
 
-@jit
+@jit_fma
 def shape(xi: float, length: float, n: Any) -> None:  # pragma: no cover - compiled
     x2 = xi * xi
     x3 = x2 * xi
@@ -45,7 +45,7 @@ def shape(xi: float, length: float, n: Any) -> None:  # pragma: no cover - compi
     n[3] = length * (x3 - x2)
 
 
-@jit
+@jit_fma
 def rail_under(
     u: Any,
     x_o: float,
@@ -62,7 +62,7 @@ def rail_under(
     )
 
 
-@jit
+@jit_fma
 def rail_under_nsh(
     u: Any,
     x_o: float,
@@ -90,7 +90,7 @@ def rail_under_nsh(
     return wp
 
 
-@jit
+@jit_fma
 def contacts(
     u: Any,
     zw: float,
@@ -120,7 +120,7 @@ def contacts(
     )  # fmt: skip
 
 
-@jit
+@jit_fma
 def contacts_nsh(
     u: Any,
     zw: float,

@@ -21,18 +21,20 @@ import numpy as np
 from railfbg.sim.banded import (
     BAND,
     band_matvec_rows,
+    band_matvec_sub_rows,
     jit,
+    jit_fma,
     ldl_factor,
     ldl_solve,
-    ldl_solve_dinv,
     ldl_solve_dinv4,
+    ldl_solve_dinv_into,
 )
 from railfbg.sim.contact import contacts, contacts_nsh, locate, rail_under_nsh, shape
 
 __all__ = ["BAND", "contacts", "jit", "locate", "run", "shape", "static_track"]
 
 
-@jit
+@jit_fma
 def run(
     u: Any,
     v: Any,
@@ -255,9 +257,7 @@ def run(
                 for c in range(nc_prev):
                     for j in range(4):
                         res[cd[c, j] - lo] -= cf[c] * cn[c, j]
-                band_matvec_rows(kband, pred, lo, hi, tmp)
-                for d in range(lo, hi):
-                    res[d - lo] -= tmp[d - lo]
+                band_matvec_sub_rows(kband, pred, lo, hi, res)
                 for q in range(sl_lo, sl_hi):
                     iw = sl_w[q]
                     i_s = sl_s[q]
@@ -342,9 +342,7 @@ def run(
                     rv[i] = s
                 for c in range(nc):
                     rv[0] -= cf[c] * cgw[c]
-                for d in range(m):
-                    dlt[d] = res[d]
-                ldl_solve_dinv(w, dinv, m, dlt)
+                ldl_solve_dinv_into(w, dinv, m, res, dlt)
                 for i in range(3):
                     yv[i] = av_inv[i, 0] * rv[0] + av_inv[i, 1] * rv[1] + av_inv[i, 2] * rv[2]
                 # Woodbury for the rank-nc contact coupling: J = A + sum k_c g_c g_c^T.
@@ -578,7 +576,7 @@ def run(
     return failures
 
 
-@jit
+@jit_fma
 def _search_from(arr: Any, x: Any, i: int) -> int:  # pragma: no cover - compiled
     # np.searchsorted(arr, x) (side "left": the first i with arr[i] >= x) for sorted arr,
     # walked from the guess i: cheap when the answer is near it.
@@ -591,7 +589,7 @@ def _search_from(arr: Any, x: Any, i: int) -> int:  # pragma: no cover - compile
     return i
 
 
-@jit
+@jit_fma
 def _h_from_cols(hcol: Any, wts: Any, c: int, m: int, h: Any) -> None:  # pragma: no cover
     # h[c] = sum_j wts[c, j] hcol[c, j] (the same order of operations as _h_at).
     n0 = wts[c, 0]
@@ -602,7 +600,7 @@ def _h_from_cols(hcol: Any, wts: Any, c: int, m: int, h: Any) -> None:  # pragma
         h[c, d] = n0 * hcol[c, 0, d] + n1 * hcol[c, 1, d] + n2 * hcol[c, 2, d] + n3 * hcol[c, 3, d]
 
 
-@jit
+@jit_fma
 def _h_at(h: Any, hcol: Any, wts: Any, hmode: Any, c: int, d: int) -> float:  # pragma: no cover
     if hmode[c] == 0:
         return float(h[c, d])
@@ -614,7 +612,7 @@ def _h_at(h: Any, hcol: Any, wts: Any, hmode: Any, c: int, d: int) -> float:  # 
     )
 
 
-@jit
+@jit_fma
 def static_track(
     u: Any,
     kband: Any,
