@@ -156,3 +156,17 @@ def test_a_submitter_reports_a_lost_shard_and_old_style_results(tmp_path: Path) 
     assert m["shards"]["shard_00001.npz"]["error"].startswith("KilledWorker")
     assert m["n_failed"] == 1
     assert "1 passes failed in 1 shards" in summary(m, tmp_path)
+
+
+def test_a_pass_that_diverges_to_nan_is_a_failure_not_a_record_of_nans(tmp_path: Path) -> None:
+    # A spring nest of 1e300 N/m validates (overrides only need to be finite and >= 0) but
+    # the integration overflows; NaN passes every convergence test, so simulate checks.
+    from railfbg.sim import Scenario, simulate
+
+    scen = {"track_length": 6.0, "start_position": 2.0, "duration": 0.03,
+            "overrides": {"vehicle.k1": 1e300}}  # fmt: skip
+    with pytest.raises(RuntimeError, match=r"not finite from step \d+ \(t = "):
+        simulate(Scenario.from_dict(scen))
+    m = run_sweep(Sweep([scen], 1), tmp_path, workers=1)
+    [fail] = m["shards"]["shard_00000.npz"]["failed"]
+    assert fail["error"].startswith("RuntimeError: simulate: the solution is not finite")

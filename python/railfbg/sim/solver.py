@@ -230,6 +230,16 @@ def simulate(scenario: Scenario) -> SimResult:
     """Simulate one pass of ``scenario``; see :class:`SimResult` for what comes back."""
     model = build_model(scenario)
     out, info = integrate(model)
+    finite = np.isfinite(out[:, :11]).all(axis=1)
+    if not finite.all():
+        # NaN does not fail a convergence test (every comparison with it is false), so a
+        # diverged pass would otherwise come back as a record of NaNs, silently.
+        k = int(np.argmin(finite))
+        raise RuntimeError(
+            f"simulate: the solution is not finite from step {k} (t = {k * model.dt:.6f} s, "
+            f"x = {model.x_path[k]:.3f} m) on: the integration diverged (check the overrides "
+            "and numerics)"
+        )
     if info["newton_failures"]:
         warnings.warn(
             f"simulate: {info['newton_failures']} of {out.shape[0] - 1} steps did not converge "

@@ -24,6 +24,12 @@ and pass i gets ``seed = base.seed + i`` unless the sweep sets the seed. Each sh
 ``shard_NNNNN.npz`` (arrays ``p<j>/<name>`` for each pass j of the shard, plus the scenarios as
 JSON; an uncompressed npz, which ``np.load`` reads like the deflated ones of earlier runs),
 written atomically; ``manifest.json`` lists the finished shards, so a rerun skips them.
+
+A pass that raises does not stop the sweep: its shard is written with the other passes (the
+failed one has no arrays, and ``{"scenario", "error"}`` in ``passes_json``), the manifest lists
+it under the shard's ``failed`` and counts it in ``n_failed``, and a rerun simulates only the
+failed passes again. A shard whose worker process died is ``done: false`` with an ``error``;
+a rerun runs it again (see :mod:`railfbg.sim.sweep_pool`).
 """
 
 from __future__ import annotations
@@ -406,6 +412,17 @@ def summary(manifest: dict[str, Any], out_dir: str | Path) -> str:
             + f"; the errors are listed in {Path(out_dir) / 'manifest.json'} "
             f"(shards.<name>.failed / .error); run the sweep again to retry them"
         )
+        shown = 0
+        for name in names:
+            e = shards[name]
+            errs = [(f"pass {f['pass']}", f["error"]) for f in e.get("failed", [])]
+            if not e.get("done"):
+                errs = [("all passes", str(e.get("error")))]
+            for what, err in errs[: 3 - shown]:
+                text += f"\n  {name} {what}: {err}"
+                shown += 1
+            if shown >= 3:
+                break
     return text
 
 
