@@ -102,20 +102,28 @@ def test_a_killed_worker_costs_only_its_shard_and_a_rerun_runs_it(tmp_path: Path
     short = {"track_length": 6.0, "start_position": 2.0, "duration": 0.03}
     # Long enough (a few tenths of a second) to be caught by the marker poll below.
     long = {"track_length": 40.0, "start_position": 2.0, "duration": 6.0, "speed": 5.0}
-    sweep = Sweep([long, short, short, short], 1)
+    sweep = Sweep([long, long, short, short], 1)
     out = tmp_path / "out"
+    out.mkdir()
+    # A marker left by an earlier run that was killed outright is not taken for this one's.
+    (out / "shard_00003.npz.running").write_text("999999")
     box: list[dict[str, Any]] = []
     th = threading.Thread(target=lambda: box.append(run_sweep(sweep, out, workers=2)))
     th.start()
-    marker = out / "shard_00000.npz.running"
     deadline = time.monotonic() + 60
-    pid = ""
-    while not pid:
-        assert time.monotonic() < deadline, "the long shard never started"
+
+    def pid_of(k: int) -> str:
         try:
-            pid = marker.read_text().strip()
+            return (out / f"shard_{k:05d}.npz.running").read_text().strip()
         except OSError:
-            time.sleep(0.002)
+            return ""
+
+    # Both long shards running, one on each worker: kill the first one's worker. The pool
+    # then terminates the other worker (its shard goes to a fresh pool, not reported lost).
+    while not (pid_of(0) and pid_of(1)):
+        assert time.monotonic() < deadline, "the long shards never started"
+        time.sleep(0.002)
+    pid = pid_of(0)
     os.kill(int(pid), signal.SIGKILL)
     th.join(120)
     assert not th.is_alive()
@@ -128,7 +136,7 @@ def test_a_killed_worker_costs_only_its_shard_and_a_rerun_runs_it(tmp_path: Path
     assert "lost to a dead worker: shard_00000.npz" in summary(m, out)
     assert not list(out.glob("*.running"))
     assert _manifest(out)["failed_shards"] == ["shard_00000.npz"]
-    assert [p.scenario["duration"] for p in read_passes(out)] == [0.03] * 3
+    assert [p.scenario["duration"] for p in read_passes(out)] == [6.0, 0.03, 0.03]
 
     stamp = (out / "shard_00001.npz").stat().st_mtime_ns
     m = run_sweep(sweep, out, workers=1)

@@ -62,6 +62,10 @@ def run_pool(todo: list[ShardTask], workers: int) -> Iterator[ShardDone | ShardL
     lost with the reason). A dead worker costs only its own shard: the rest is run again."""
     pending = list(todo)
     restarts = 0
+    for _, path, _ in pending:
+        # Left by a run that was itself killed: not this run's evidence of a dead worker.
+        with contextlib.suppress(OSError):
+            os.unlink(path + MARKER_SUFFIX)
     while pending:
         unfinished: list[ShardTask] = []
         pool = ProcessPoolExecutor(max_workers=min(workers, len(pending)), initializer=_init_worker)
