@@ -112,13 +112,18 @@ def _passes(dirs: list[Path]) -> list[Any]:
 def _corpus(args: argparse.Namespace) -> int:
     from railfbg.cli import CommandError
     from railfbg.detect.corpus import passes
-    from railfbg.sim.sweep import Sweep, run_sweep
+    from railfbg.sim.sweep import Sweep, run_sweep, summary
 
     if args.passes < 1 or (args.workers is not None and args.workers < 1):
         raise CommandError("--passes and --workers must be >= 1")
     sweep = Sweep(passes(args.passes, args.seed, split=args.split), passes_per_shard=20)
     manifest = run_sweep(sweep, args.output, workers=args.workers)
     print(f"{args.output}: {len(sweep.passes)} passes in {manifest['seconds']:.0f} s")
+    if manifest["n_failed"]:
+        # The corpus is usable without them (read_passes skips failed passes), but incomplete:
+        # say so and exit 1; running the command again retries only the failures.
+        print(summary(manifest, args.output))
+        return 1
     return 0
 
 
