@@ -264,11 +264,15 @@ class Pipeline:
             seen = self._streams[o].open_candidate() if o != side else None
             if seen is None or abs(seen[0] - e.t) > self.pair_window_s:
                 continue
-            hi, lo = max(seen[1], e.amplitude), min(seen[1], e.amplitude)
-            if math.isfinite(hi) and lo > 0 and hi / lo <= self.pair_ratio:
+            if self._alike(seen[1], e.amplitude):
                 self.stats[side].early["paired"] += 1
                 return True
         return False
+
+    def _alike(self, a: float, b: float) -> bool:
+        """Two rails' impact amplitudes within ``pair_ratio`` of each other."""
+        hi, lo = max(a, b), min(a, b)
+        return math.isfinite(hi) and lo > 0 and hi / lo <= self.pair_ratio
 
     def _early(self, side: str, e: Event, reported_s: float) -> Detection:
         d = self._detection(side, e, reported_s, stage="early")
@@ -295,8 +299,9 @@ class Pipeline:
         """Set aside events seen on both rails at once with like amplitudes (a joint or a
         crossing spans both rails; a break or a crack is in one), release the rest.
 
-        An event waits :attr:`pair_hold_s` for its partner. Amplitudes more than ``pair_ratio`` apart are not a pair: a break felt
-        through the axle on the other wheel is much weaker there, and is still reported."""
+        An event waits :attr:`pair_hold_s` for its partner. Amplitudes more than ``pair_ratio``
+        apart are not a pair: a break felt through the axle on the other wheel is much weaker
+        there, and is still reported. A set-aside event that had an early alert withdraws it."""
         # A "none" event only withdraws an early alert: it is not a rail event to pair.
         out = [
             d for s, e, _ in new if e.kind == "none" and (d := self._conclude(s, e, now_s, True))
@@ -311,9 +316,7 @@ class Pipeline:
                         continue
                     if abs(ei.t - ej.t) > self.pair_window_s:
                         continue
-                    hi = max(ei.amplitude, ej.amplitude)
-                    lo = min(ei.amplitude, ej.amplitude)
-                    if math.isfinite(hi) and lo > 0 and hi / lo <= self.pair_ratio:
+                    if self._alike(ei.amplitude, ej.amplitude):
                         gone |= {i, j}
                         self.stats[si].paired += 1
                         self.stats[sj].paired += 1
