@@ -115,6 +115,38 @@ def test_chinese_spectrum_needs_a_rail_and_a_bounded_band() -> None:
         ).validate()
 
 
+def test_high_speed_ballastless_profile_matches_the_piecewise_power_law() -> None:
+    # TB/T 3352-2014 vertical profile, written out in the standard's units: S = A / f^n in
+    # mm^2/(1/m), f in 1/m, switching at 0.0187, 0.0474, 0.1533 1/m.
+    segments = [(0.005, 1.0544e-5, 3.3891), (0.0187, 3.5588e-3, 1.9271),
+                (0.0474, 1.9784e-2, 1.3643), (0.1533, 3.9488e-4, 3.4516)]  # fmt: skip
+    edges = [lo for lo, _, _ in segments] + [0.5]
+
+    def published(f: np.ndarray) -> np.ndarray:
+        k = np.searchsorted(edges, f, side="right") - 1
+        return np.array([segments[i][1] / x ** segments[i][2] for i, x in zip(k, f, strict=True)])
+
+    step = 0.25
+    spec = Irregularity("tbt3352", min_wavelength=2.0, max_wavelength=200.0)
+    prof_mm = generate(spec, 200_000.0, step, seed=3) * 1e3
+    f, pxx = welch(prof_mm, fs=1 / step, nperseg=8192)  # mm^2 per (cycle/m)
+    band = (f > 1 / 150.0) & (f < 1 / 2.5)
+    ratio = pxx[band] / published(f[band])
+    assert np.exp(np.mean(np.log(ratio))) == pytest.approx(1.0, abs=0.08)
+    assert np.all((ratio > 0.4) & (ratio < 2.2))
+    # RMS against the closed-form integral of the power law over 2-200 m (1.22 mm).
+    var = sum(
+        a * (hi ** (1 - n) - lo ** (1 - n)) / (1 - n)
+        for (lo, a, n), hi in zip(segments, edges[1:], strict=True)
+    )
+    assert float(np.std(prof_mm)) == pytest.approx(np.sqrt(var), rel=0.1)
+    # The standard defines 2-200 m only: a scenario asking for shorter waves is refused.
+    base = Scenario(track_length=8.0, start_position=3.0, duration=0.05)
+    with pytest.raises(ValueError, match=r"2\.\.200 m for psd 'tbt3352'"):
+        replace(base, irregularity=Irregularity("tbt3352")).validate()
+    replace(base, irregularity=spec).validate()
+
+
 def test_irregularity_is_reproducible_from_seed() -> None:
     spec = Irregularity("fra", track_class=3)
     a = generate(spec, 100.0, 0.01, seed=11)

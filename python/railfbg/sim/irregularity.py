@@ -16,6 +16,12 @@ PSDs are one-sided in the spatial angular frequency Omega (rad/m): the profile v
   and Transportation Engineering (Chang'an University) 2002, no. 3
   (http://transport.chd.edu.cn/article/id/200203006). Converted here to rad/m:
   ``S_Omega(Omega) = S(Omega / 2 pi) / (2 pi) * 1e-6``.
+- China's high-speed ballastless track spectrum (TB/T 3352-2014), vertical profile: a piecewise
+  power law ``S(f) = A_i / f^n_i`` in mm^2/(1/m), f in 1/m, defined for 0.005-0.5 1/m (2-200 m)
+  with switch frequencies 0.0187, 0.0474, 0.1533 1/m. Its coefficients (``TBT3352_VERTICAL``)
+  are the same in three independent public codes (a MATLAB ``PowerSpectrum_ChineseHighSpeed``
+  and two Python modules); the four segments meet at the switch frequencies to within 0.4 %,
+  which a mistyped coefficient would break. Converted to rad/m as the trunk-line fit.
 """
 
 from __future__ import annotations
@@ -37,6 +43,13 @@ CHINESE_TRUNK: dict[str, tuple[float, float, float, float, float, float, float]]
     "left": (0.1270, -2.1531, 1.5503, 4.9835, 1.3891, -0.0327, 0.0018),
     "right": (0.3326, -1.3757, 0.5497, 2.4907, 0.4057, 0.0858, -0.0014),
 }
+# (segment's lower switch frequency in 1/m, A in mm^2/(1/m) * (1/m)^n, n) per segment.
+TBT3352_VERTICAL: tuple[tuple[float, float, float], ...] = (
+    (0.0, 1.0544e-5, 3.3891),
+    (0.0187, 3.5588e-3, 1.9271),
+    (0.0474, 1.9784e-2, 1.3643),
+    (0.1533, 3.9488e-4, 3.4516),
+)
 
 
 def psd(spec: Irregularity, omega: FloatArray) -> FloatArray:
@@ -55,6 +68,12 @@ def psd(spec: Irregularity, omega: FloatArray) -> FloatArray:
             s_f = a * (f * f + b * f + c) / (f**4 + d * f**3 + e * f * f + f_ * f + g)
             # mm^2/(1/m) -> m^2/(rad/m): dOmega = 2 pi df.
             return np.asarray(s_f * 1e-6 / (2 * np.pi))
+        if spec.psd == "tbt3352":
+            f = np.asarray(omega, dtype=float) / (2 * np.pi)
+            seg = np.searchsorted([lo for lo, _, _ in TBT3352_VERTICAL], f, side="right") - 1
+            coef = np.array([c for _, c, _ in TBT3352_VERTICAL])[seg]
+            power = np.array([e for _, _, e in TBT3352_VERTICAL])[seg]
+            return np.asarray(coef / f**power * 1e-6 / (2 * np.pi))
     raise ValueError(f"irregularity.psd: unknown PSD {spec.psd!r}")
 
 

@@ -99,10 +99,11 @@ class TrackItem:
 
 @dataclass(frozen=True)
 class Irregularity:
-    """Random vertical profile: ``psd`` in {"fra", "ore", "chinese"}, ``track_class`` 1-6 (FRA),
-    ``grade`` "low"/"high" (ORE B176) or "left"/"right" (the rail of the Chinese trunk-line
-    fit, which is published per rail, not per quality grade), generated between
-    ``min_wavelength`` and ``max_wavelength`` (m)."""
+    """Random vertical profile: ``psd`` in {"fra", "ore", "chinese", "tbt3352"},
+    ``track_class`` 1-6 (FRA), ``grade`` "low"/"high" (ORE B176) or "left"/"right" (the rail
+    of the Chinese trunk-line fit, which is published per rail, not per quality grade; unused by
+    "tbt3352", China's high-speed ballastless track spectrum, defined for 2-200 m), generated
+    between ``min_wavelength`` and ``max_wavelength`` (m)."""
 
     psd: str = "fra"
     track_class: int = 4
@@ -192,9 +193,20 @@ class Scenario:
             )
         if self.irregularity is not None:
             irr = self.irregularity
-            if irr.psd not in ("fra", "ore", "chinese"):
+            if irr.psd not in ("fra", "ore", "chinese", "tbt3352"):
                 raise ValueError(
-                    f"irregularity.psd must be 'fra', 'ore' or 'chinese', got {irr.psd!r}"
+                    "irregularity.psd must be 'fra', 'ore', 'chinese' or 'tbt3352', got "
+                    f"{irr.psd!r}"
+                )
+            if irr.psd == "tbt3352" and not (
+                irr.min_wavelength >= 2.0 - 1e-9 and irr.max_wavelength <= 200.0 + 1e-9
+            ):
+                # The standard's fit covers 2-200 m; shorter waves are other irregularities
+                # (joints, corrugation: items), longer ones are not managed by it.
+                raise ValueError(
+                    "irregularity.min_wavelength/max_wavelength must lie in 2..200 m for psd "
+                    f"'tbt3352' (the spectrum is defined there), got {irr.min_wavelength!r}.."
+                    f"{irr.max_wavelength!r}"
                 )
             if irr.psd == "fra" and irr.track_class not in range(1, 7):
                 raise ValueError(f"irregularity.track_class must be 1..6, got {irr.track_class!r}")
