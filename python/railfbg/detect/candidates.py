@@ -133,11 +133,6 @@ class CandidateStream:
         start, else the first sample whose noise level is not known yet."""
         return self._start if self._start is not None else self._n
 
-    @property
-    def lag(self) -> int:
-        """Most samples a candidate can close after its last active sample."""
-        return self._noise.held + self.config.hold + self.config.context
-
     def open_candidate(self) -> tuple[int, int, float] | None:
         """The open candidate as seen so far: (start, largest finest-scale impact sample, its
         magnitude in model units), or None."""

@@ -366,7 +366,7 @@ class DetectorStream:
     def _classify(self, items: list[Candidate | EarlyCandidate]) -> list[Event]:
         out: list[Event] = []
         cands = [c for c in items if isinstance(c, Candidate)]
-        looks = [c for c in items if isinstance(c, EarlyCandidate)] if self._early_net else []
+        looks = [c for c in items if isinstance(c, EarlyCandidate)]
         early = {}
         if looks and self._early_net is not None:
             pe = self._early_net.predict(np.vstack([c.features for c in looks]))

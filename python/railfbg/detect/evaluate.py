@@ -168,8 +168,12 @@ def run(
             rng = np.random.default_rng([seed, i, k])
             noisy = add_noise(p.accel - p.accel.mean(), snr, rng)
             events, reported = streamed(detector, noisy, p.fs, p.x, block, p.speed)
-            final = [(e, r) for e, r in zip(events, reported, strict=True) if e.stage == "final"]
-            final = [(e, r) for e, r in final if e.kind != "none"]  # "none" only concludes
+            # A final "none" only concludes an early event: not a detection.
+            final = [
+                (e, r)
+                for e, r in zip(events, reported, strict=True)
+                if e.stage == "final" and e.kind != "none"
+            ]
             o = judge(p, [e for e, _ in final], i, snr, radius_m, [r for _, r in final])
             if detector.early_network is not None:
                 early = [

@@ -241,10 +241,7 @@ class Pipeline:
             self._acc[side].extend(a.tolist())
             new += [(side, e, reported) for e in self._streams[side].process(a, speed, position)]
         self._n += n
-        # Both sides have now seen the same samples: an early look can be paired at once.
-        early = [x for x in new if x[1].stage == "early"]
-        out += [self._early(side, e, reported) for side, e, _ in early if not self._twin(side, e)]
-        return out + self._pair([x for x in new if x[1].stage != "early"], reported, final=False)
+        return out + self._decide(new, reported, final=False)
 
     def flush(self) -> list[Detection]:
         """End of the stream: the events still open."""
@@ -252,8 +249,19 @@ class Pipeline:
             return []
         end = self._t0_ns / 1e9 + self._n / self.fs
         new = [(s, e, end) for s in self.columns for e in self._streams[s].flush()]
-        out = [self._early(s, e, end) for s, e, _ in new if e.stage == "early"]
-        return out + self._pair([x for x in new if x[1].stage != "early"], end, final=True)
+        return self._decide(new, end, final=True)
+
+    def _decide(
+        self, new: list[tuple[str, Event, float]], now_s: float, final: bool
+    ) -> list[Detection]:
+        """Early events are sent at once unless the other rail has their twin (both sides have
+        seen the same samples by now); final ones go through the two-rail pairing."""
+        out = [
+            self._early(s, e, now_s)
+            for s, e, _ in new
+            if e.stage == "early" and not self._twin(s, e)
+        ]
+        return out + self._pair([x for x in new if x[1].stage != "early"], now_s, final)
 
     def _twin(self, side: str, e: Event) -> bool:
         """Whether the other rail has an open candidate with a like impact within the pairing
