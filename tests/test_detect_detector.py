@@ -9,7 +9,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from railfbg.detect.detector import Detector, FeatureConfig
+from railfbg.detect.config import FeatureConfig
+from railfbg.detect.detector import Detector
 from railfbg.detect.events import EventRule
 from railfbg.detect.features import features
 from railfbg.detect.rbf import ModelFileError, RBFNetwork

@@ -18,7 +18,8 @@ from railfbg.detect.candidates import (
     EarlyCandidate,
     event_features,
 )
-from railfbg.detect.detector import Detector, FeatureConfig
+from railfbg.detect.config import FeatureConfig
+from railfbg.detect.detector import Detector
 from railfbg.detect.features import ScaleStream
 from railfbg.detect.noise import MAD_TO_SIGMA, NoiseConfig, NoiseStream
 from railfbg.detect.rbf import RBFNetwork

@@ -14,8 +14,9 @@ import pytest
 import pywt
 
 from railfbg.detect import baselines, evaluate
+from railfbg.detect.config import FeatureConfig, ThresholdBands
 from railfbg.detect.corpus import Pass, passes, read_passes
-from railfbg.detect.detector import Detector, FeatureConfig, ThresholdBands
+from railfbg.detect.detector import Detector
 from railfbg.detect.events import Event
 from railfbg.detect.thresholds import calibrate
 from railfbg.sim.sweep import Sweep, run_sweep

@@ -17,7 +17,8 @@ import pytest
 from railfbg.alerts.collector import Collector, CollectorConfig
 from railfbg.alerts.link import LinkConfig
 from railfbg.alerts.store import HistoryFilter
-from railfbg.detect.detector import Detector, FeatureConfig
+from railfbg.detect.config import FeatureConfig
+from railfbg.detect.detector import Detector
 from railfbg.edge.config import (
     AlertsSection,
     ConfigError,

@@ -10,13 +10,16 @@ feature vector per candidate into an RBF classifier with an output per class. Mo
 (simulated passes), training, thresholds, baselines, evaluate and report (``railfbg evaluate``).
 """
 
-from railfbg.detect.detector import Detector, DetectorStream, FeatureConfig
+from railfbg.detect.backend import DetectorBackend
+from railfbg.detect.config import FeatureConfig
+from railfbg.detect.detector import Detector, DetectorStream
 from railfbg.detect.events import Event, EventRule, EventTracker
 from railfbg.detect.features import FeatureStream, features
 from railfbg.detect.rbf import ModelFileError, RBFNetwork, nearest_widths
 
 __all__ = [
     "Detector",
+    "DetectorBackend",
     "DetectorStream",
     "Event",
     "EventRule",

@@ -21,9 +21,10 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from railfbg.detect.config import FeatureConfig, ThresholdBands
 from railfbg.detect.corpus import Pass
 from railfbg.detect.dataset import PAPER_SNRS, add_noise
-from railfbg.detect.detector import Detector, FeatureConfig, ThresholdBands
+from railfbg.detect.detector import Detector
 from railfbg.detect.events import BREAK_LEVEL, CRACK_LEVEL, EventRule
 
 FloatArray = npt.NDArray[np.float64]

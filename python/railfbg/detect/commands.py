@@ -152,7 +152,7 @@ def _train(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from railfbg.cli import CommandError
-    from railfbg.detect.detector import ThresholdBands
+    from railfbg.detect.config import ThresholdBands
     from railfbg.detect.training import TrainConfig, default_features, train
     from railfbg.progress import bar
 

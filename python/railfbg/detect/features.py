@@ -19,14 +19,15 @@ from railfbg.dsp import WaveletCascade
 FloatArray = npt.NDArray[np.float64]
 
 
-class ScaleStream:
-    """The signal and its undecimated details, aligned: ``(x float64[m], d float64[m, levels])``
-    for consecutive samples, ``d[:, j-1]`` being level j's detail at the same instant as ``x``."""
+class ScaleAligner:
+    """The detector back end's first step: the cascade's raw detail columns (column k from input
+    sample k, level j's detail of sample k arriving ``delay_j`` columns later) lined up with the
+    signal, ``(x float64[m], d float64[m, levels])``, ``d[:, j-1]`` being level j's detail at the
+    same instant as ``x``. A sample is complete once the slowest level has delivered it, so the
+    output lags the input by ``lag = max(delays)`` samples; any chunking gives the same output."""
 
-    def __init__(self, wavelet: str = "db3", levels: int = 4) -> None:
-        # The Rust thresholds are not used here: callers threshold per sample (speed bands).
-        self._cascade = WaveletCascade(wavelet, levels, [0.0] * levels)
-        self.delays: list[int] = list(self._cascade.delays)
+    def __init__(self, delays: list[int]) -> None:
+        self.delays = list(delays)
         self.lag = max(self.delays)
         self.reset()
 
@@ -34,28 +35,40 @@ class ScaleStream:
     def levels(self) -> int:
         return len(self.delays)
 
+    @property
+    def pending(self) -> int:
+        """Samples received whose slowest detail has not come in yet."""
+        return self._x.size
+
     def reset(self) -> None:
         """Forget all history."""
-        self._cascade.reset()
         self._x = np.zeros(0)
         self._d = [np.zeros(0) for _ in self.delays]
         # Level j's first delay_j columns belong to samples before the first one: dropped.
         self._skip = list(self.delays)
         self.emitted = 0
 
-    def process(self, x: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
-        """Feed samples; returns the aligned samples that became complete (possibly none)."""
+    def process(
+        self, x: npt.ArrayLike, details: npt.ArrayLike, limit: int | None = None
+    ) -> tuple[FloatArray, FloatArray]:
+        """Feed samples ``x`` float64[n] and their cascade columns float64[levels, n]; returns
+        the aligned samples that became complete (at most ``limit`` of them)."""
         xa = np.ascontiguousarray(x, dtype=np.float64)
-        if xa.ndim != 1:
-            raise ValueError(f"x must be 1-D, not {xa.shape}")
-        block = self._cascade.process(xa)
+        da = np.asarray(details, dtype=np.float64)
+        if xa.ndim != 1 or da.shape != (self.levels, xa.size):
+            raise ValueError(
+                f"x float64[n] and details float64[{self.levels}, n] expected, not "
+                f"{xa.shape} and {da.shape}"
+            )
         self._x = np.concatenate([self._x, xa])
         for j in range(self.levels):
-            col = block.details[j]
+            col = da[j]
             drop = min(self._skip[j], col.size)
             self._skip[j] -= drop
             self._d[j] = np.concatenate([self._d[j], col[drop:]])
         m = min(self._x.size, *(d.size for d in self._d))
+        if limit is not None:
+            m = min(m, limit)
         xs = self._x[:m]
         ds = np.empty((m, self.levels))
         for j, d in enumerate(self._d):
@@ -65,15 +78,53 @@ class ScaleStream:
         self.emitted += m
         return xs, ds
 
+
+class ScaleStream:
+    """The detector's front end for offline work: the signal's undecimated db3 details,
+    aligned (the cascade, then :class:`ScaleAligner`)."""
+
+    def __init__(self, wavelet: str = "db3", levels: int = 4) -> None:
+        # The Rust thresholds are not used here: callers threshold per sample (speed bands).
+        self._cascade = WaveletCascade(wavelet, levels, [0.0] * levels)
+        self._align = ScaleAligner(list(self._cascade.delays))
+        self.delays: list[int] = self._align.delays
+        self.lag = self._align.lag
+
+    @property
+    def levels(self) -> int:
+        return len(self.delays)
+
+    @property
+    def emitted(self) -> int:
+        return self._align.emitted
+
+    def reset(self) -> None:
+        """Forget all history."""
+        self._cascade.reset()
+        self._align.reset()
+
+    def process(self, x: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Feed samples; returns the aligned samples that became complete (possibly none)."""
+        xa = np.ascontiguousarray(x, dtype=np.float64)
+        if xa.ndim != 1:
+            raise ValueError(f"x must be 1-D, not {xa.shape}")
+        return self._align.process(xa, self._cascade.process(xa).details)
+
+    def tail(self) -> tuple[FloatArray, FloatArray]:
+        """What completes the samples held back at the end of a recording: ``lag`` zeros and
+        their cascade columns (for :meth:`ScaleAligner.process` with ``limit``)."""
+        z = np.zeros(self.lag)
+        return z, self._cascade.process(z).details
+
     def flush(self) -> tuple[FloatArray, FloatArray]:
         """The samples still held back, completed by feeding zeros (end of a recording). The
         stream then starts afresh: the next sample is treated as the first of a new recording."""
-        pending = self._x.size
+        pending = self._align.pending
         emitted = self.emitted + pending
-        xs, ds = self.process(np.zeros(self.lag))
+        xs, ds = self._align.process(*self.tail(), limit=pending)
         self.reset()
-        self.emitted = emitted
-        return xs[:pending], ds[:pending]
+        self._align.emitted = emitted
+        return xs, ds
 
 
 def hard_threshold(d: FloatArray, thresholds: npt.ArrayLike) -> FloatArray:

@@ -258,8 +258,12 @@ def nearest_widths(centres: FloatArray, p: int) -> FloatArray:
     return widths
 
 
-def load_npz(path: str | Path, fmt: str, version: int) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Arrays and metadata of a railfbg .npz model file, with clear errors."""
+def load_npz(
+    path: str | Path, fmt: str, version: int | tuple[int, ...]
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Arrays and metadata of a railfbg .npz model file (of one of the ``version`` s), with
+    clear errors."""
+    known = (version,) if isinstance(version, int) else version
     p = Path(path)
     try:
         with np.load(p, allow_pickle=False) as z:
@@ -277,8 +281,9 @@ def load_npz(path: str | Path, fmt: str, version: int) -> tuple[dict[str, Any], 
             f"{p}: format {meta.get('format') if isinstance(meta, dict) else meta!r}"
             f", expected {fmt!r}"
         )
-    if meta.get("version") != version:
+    if meta.get("version") not in known:
         raise ModelFileError(
-            f"{p}: version {meta.get('version')!r} is not supported (this reader knows {version})"
+            f"{p}: version {meta.get('version')!r} is not supported (this reader knows "
+            f"{', '.join(map(str, known))})"
         )
     return arrays, meta

@@ -19,9 +19,9 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 import numpy.typing as npt
 
+from railfbg.detect.config import FeatureConfig, ThresholdBands
 from railfbg.detect.corpus import Pass
 from railfbg.detect.dataset import add_noise
-from railfbg.detect.detector import FeatureConfig, ThresholdBands
 from railfbg.detect.features import ScaleStream
 from railfbg.detect.noise import MAD_TO_SIGMA
 

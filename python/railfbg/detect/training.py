@@ -24,10 +24,12 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from railfbg.detect.backend import RowStream
 from railfbg.detect.candidates import Candidate, CandidateStream
+from railfbg.detect.config import FeatureConfig
 from railfbg.detect.corpus import Pass
 from railfbg.detect.dataset import PAPER_SNRS, add_noise, targets
-from railfbg.detect.detector import Detector, FeatureConfig, RowStream
+from railfbg.detect.detector import Detector
 from railfbg.detect.events import EventRule
 from railfbg.detect.features import ScaleStream
 from railfbg.detect.rbf import RBFNetwork

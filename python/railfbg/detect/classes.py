@@ -1,0 +1,107 @@
+"""From a network's per-class outputs to a decision: calibrated probabilities and operating points.
+
+The RBF networks give one output per class (none, crack, break), trained to one-hot targets; those
+are scores, not probabilities. A :class:`Decision` maps them to probabilities with a multinomial
+logistic calibration (``p = softmax(W y + b)``, fitted on held-out passes: railfbg.detect.calibrate)
+and then applies the operating points: a break is called where ``p_break >= break_min``, else a
+crack where ``p_crack >= crack_min``; each threshold is chosen in training for a stated false-alarm
+rate and written into the model file. Without a calibration the decision is the raw argmax (models
+of format version 1), and the score is the winning raw output.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+CLASSES = ("none", "crack", "break")
+"""Output columns of a per-class network."""
+
+
+def softmax(z: FloatArray) -> FloatArray:
+    """Row-wise softmax of float64[n, k] (or float64[k])."""
+    z = z - np.max(z, axis=-1, keepdims=True)
+    e = np.exp(z)
+    out: FloatArray = e / e.sum(axis=-1, keepdims=True)
+    return out
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """``p = softmax(weights @ y + bias)`` for a network's outputs ``y`` float64[3]."""
+
+    weights: tuple[tuple[float, ...], ...]
+    bias: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        w = np.asarray(self.weights, dtype=np.float64)
+        b = np.asarray(self.bias, dtype=np.float64)
+        k = len(CLASSES)
+        if (
+            w.shape != (k, k)
+            or b.shape != (k,)
+            or not (np.isfinite(w).all() and np.isfinite(b).all())
+        ):
+            raise ValueError(f"Calibration needs finite weights {k}x{k} and bias {k}")
+
+    def probabilities(self, y: npt.ArrayLike) -> FloatArray:
+        """Class probabilities float64[n, 3] (or [3]) for outputs ``y``."""
+        ya = np.asarray(y, dtype=np.float64)
+        w = np.asarray(self.weights)
+        return softmax(ya @ w.T + np.asarray(self.bias))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"weights": [list(r) for r in self.weights], "bias": list(self.bias)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Calibration:
+        return cls(
+            tuple(tuple(float(v) for v in row) for row in d["weights"]),
+            tuple(float(v) for v in d["bias"]),
+        )
+
+
+@dataclass(frozen=True)
+class OperatingPoint:
+    """Probability thresholds (0..1) for calling a break, and then a crack."""
+
+    break_min: float = 0.5
+    crack_min: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in ("break_min", "crack_min"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and 0.0 < v <= 1.0):
+                raise ValueError(f"OperatingPoint.{name} must be in (0, 1], not {v!r}")
+
+
+@dataclass(frozen=True)
+class Decision:
+    """A network's calibration and operating point (see the module doc); the defaults are the
+    raw argmax."""
+
+    calibration: Calibration | None = None
+    point: OperatingPoint = OperatingPoint()
+
+    def final(self, y: FloatArray) -> tuple[str, float]:
+        """The class of one candidate's outputs ``y`` float64[3], and its score (the
+        probability of that class, or the raw output without a calibration)."""
+        if self.calibration is None:
+            k = int(np.argmax(y))
+            return CLASSES[k], float(y[k])
+        p = self.calibration.probabilities(y)
+        if p[2] >= self.point.break_min:
+            return "break", float(p[2])
+        if p[1] >= self.point.crack_min:
+            return "crack", float(p[1])
+        return "none", float(p[0])
+
+    def early(self, y: FloatArray) -> tuple[str, float]:
+        """An early look's call: "break" or "none" (an early look never calls a crack)."""
+        k, p = self.final(y)
+        return ("break", p) if k == "break" else ("none", p)
