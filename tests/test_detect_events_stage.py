@@ -119,7 +119,7 @@ def test_event_features_of_a_known_span() -> None:
     a = np.full((100, 4), 0.5)
     u[20, 0], u[60, 0] = 10.0, 8.0  # two impacts on the finest scale
     u[30, 3] = 6.0  # coarse scale peaks 10 samples after the first impact
-    f = event_features(u, a, 4.0, FS, CandidateConfig())
+    f = event_features(u, a, 4.0, FS, CandidateConfig(features=1))
     assert f[0] == np.log1p(10.0)
     assert f[3] == np.log1p(6.0)
     assert f[4] == np.log10(0.5 + 1e-6)
@@ -130,9 +130,36 @@ def test_event_features_of_a_known_span() -> None:
     assert math.isclose(f[-1], 1.0, rel_tol=1e-9)  # all coarse energy after the first impact
 
 
+def test_event_features_v2_of_a_known_span() -> None:
+    # Scale 1: an impact of 2 g at sample 20 and a second of 1 g at 60; scale 4: 0.1 g
+    # everywhere but 1 g at 30 and a ring of 0.5 g over 40-59 (6-36 samples after its peak).
+    m = 100
+    u = np.zeros((m, 4))
+    a = np.full((m, 4), 0.1)
+    a[20, 0], a[60, 0] = 2.0, 1.0
+    u[20, 0], u[60, 0] = 10.0, 8.0
+    a[30, 3], u[30, 3] = 1.0, 6.0
+    a[40:60, 3] = 0.5
+    u[5, 3] = 2.0  # coarse activity before the first impact
+    f = event_features(u, a, 4.0, FS, CandidateConfig())
+    assert f.size == CandidateConfig().n_features(4) == 25
+    assert f[0] == np.log1p(10.0) and f[3] == np.log1p(6.0)
+    assert f[4] == np.log10(2.0 + 1e-6) and f[7] == np.log10(1.0 + 1e-6)
+    e = (a**2).sum(axis=0)
+    np.testing.assert_allclose(f[8:12], e / e.sum())
+    # Scale 4's ring-down: samples 36-65 after a peak at 30 hold 20 x 0.25 + 10 x 0.01; the
+    # peak's window 27-33 holds 1 + 6 x 0.01.
+    assert math.isclose(f[15], math.log10((20 * 0.25 + 10 * 0.01 + 1e-12) / (1.06 + 1e-12)))
+    assert math.isclose(f[16 + 3], (30 - 20) / FS)  # lag of scale 4's peak
+    assert math.isclose(f[-5], math.log(m / FS))
+    assert f[-4] == 2  # two separate impacts
+    assert math.isclose(f[-2], (60 - 20) / FS)  # from the first impact to the other
+    assert math.isclose(f[-1], math.log1p(4.0 / 17))  # mean u^2 of scale 4 over 0..16
+
+
 def _event_detector() -> Detector:
     fc = FeatureConfig(kind="event")
-    n = CandidateConfig.n_features(4)
+    n = CandidateConfig().n_features(4)
     rng = np.random.default_rng(0)
     x = rng.normal(size=(300, n))
     y = np.eye(3)[rng.integers(0, 3, 300)]
@@ -181,5 +208,5 @@ def test_event_model_file_round_trip(tmp_path) -> None:
     assert back.detect(x, FS) == det.detect(x, FS)
     assert back.detect(x, FS, 10.0, early=True) == det.detect(x, FS, 10.0, early=True)
     assert back.early_network is not None and det.early_network is not None
-    f = np.random.default_rng(7).normal(size=(5, CandidateConfig.n_features(4)))
+    f = np.random.default_rng(7).normal(size=(5, CandidateConfig().n_features(4)))
     np.testing.assert_array_equal(back.early_network.predict(f), det.early_network.predict(f))

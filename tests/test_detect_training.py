@@ -103,13 +103,45 @@ def test_judge_matches_events_to_items() -> None:
 
 
 def test_corpus_passes_are_reproducible_and_split() -> None:
-    a, b = passes(20, 3), passes(20, 3)
+    a, b = passes(20, 3, physics="presets"), passes(20, 3, physics="presets")
     assert a == b
-    test = passes(20, 3, split="test")
+    test = passes(20, 3, split="test", physics="presets")
     assert all(p["speed"] % 5 == 0 for p in a)
     assert all(p["speed"] % 5 != 0 for p in test)
     with pytest.raises(ValueError, match="split"):
         passes(1, 0, split="validation")
+    with pytest.raises(ValueError, match="physics"):
+        passes(1, 0, physics="lucky")
+
+
+def test_randomised_corpus_spans_the_physics_and_simulates() -> None:
+    from railfbg.sim import simulate
+    from railfbg.sim.params import RAIL_SECTIONS, jenkins_hertz_constant
+    from railfbg.sim.scenario import Scenario
+
+    ps = passes(400, 5)
+    assert ps == passes(400, 5) and ps != passes(400, 5, split="test")
+    tags = [p["tags"] for p in ps]
+    assert {t["rail"] for t in tags} == set(RAIL_SECTIONS)
+    assert {t["bogie"] for t in tags} == {"three_piece", "heavy_haul", "primary"}
+    stiff = np.array([t["stiffness"] for t in tags])
+    assert stiff.min() < 0.6 and stiff.max() > 1.7  # x0.4..x2.5 per support, geometric mean
+    speeds = np.array([p["speed"] for p in ps])
+    assert speeds.min() < 6 and speeds.max() > 42
+    for p in ps:  # the Hertz constant follows the wheel radius drawn
+        o = p["overrides"]
+        assert o["vehicle.hertz_constant"] == jenkins_hertz_constant(o["vehicle.wheel_radius"])
+    kinds = [it["kind"] for p in ps for it in p["items"]]
+    assert "wheel_flat" in kinds
+    breaks = [it for p in ps for it in p["items"] if it["kind"] == "break"]
+    assert any(b.get("held") for b in breaks) and any(not b.get("held") for b in breaks)
+    assert all(b["gap"] >= 0.03 for b in breaks if b.get("held"))
+    # Every kind of pass is a valid scenario; a held break and a flat simulate.
+    for p in ps:
+        Scenario.from_dict(p)
+    flat = next(p for p in ps if p["items"] and p["items"][0]["kind"] == "wheel_flat")
+    r = simulate(Scenario.from_dict({**flat, "duration": 0.3}))
+    assert np.all(np.isfinite(r.acceleration["wheel"]))
 
 
 @pytest.fixture(scope="module")
@@ -150,7 +182,9 @@ def _cli(*args: str | Path) -> subprocess.CompletedProcess[str]:
 def test_train_evaluate_and_inspect_through_the_cli(corpus: Path, tmp_path: Path) -> None:
     assert len(list(read_passes(corpus))) == 12
     model = tmp_path / "m.npz"
-    r = _cli("train", corpus, "-o", model, "--hidden", "9")
+    # A dozen passes cannot measure a false-alarm budget: uncalibrated argmax here (the
+    # calibration and operating points are tested in test_detect_calibrate.py).
+    r = _cli("train", corpus, "-o", model, "--hidden", "9", "--calibration-share", "0")
     assert r.returncode == 0, r.stderr
     det = Detector.load(model)
     assert det.meta["passes"] == 12 and det.meta["rows_break"] > 0

@@ -59,8 +59,13 @@ class CandidateConfig:
     early: int = 20
     tau: float | None = None
     noise: NoiseConfig = field(default_factory=NoiseConfig)
+    features: int = 2
+    """Feature set: 2 (the physics- and scale-aware set, module doc) or 1 (the first design's,
+    for models trained before it)."""
 
     def __post_init__(self) -> None:
+        if self.features not in (1, 2, 3):
+            raise ValueError(f"CandidateConfig.features must be 1, 2 or 3, not {self.features!r}")
         for name in ("hold", "max_len", "context", "impact_gap", "early"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"CandidateConfig.{name} must be >= 1")
@@ -71,9 +76,10 @@ class CandidateConfig:
         if self.tau is not None and not (math.isfinite(self.tau) and self.tau > 0):
             raise ValueError(f"CandidateConfig.tau must be > 0, not {self.tau}")
 
-    @staticmethod
-    def n_features(levels: int) -> int:
-        return 5 * levels + 3
+    def n_features(self, levels: int) -> int:
+        if self.features == 1:
+            return 5 * levels + 3
+        return 5 * levels + 5 + (len(ENERGY_WINDOWS) * levels if self.features == 3 else 0)
 
 
 @dataclass(frozen=True)
@@ -231,10 +237,12 @@ class CandidateStream:
 def event_features(
     u: FloatArray, a: FloatArray, tau: float, fs: float, cfg: CandidateConfig
 ) -> FloatArray:
-    """One candidate's feature vector float64[5 * levels + 3] (see the module doc) from its
-    span's noise-unit magnitudes ``u`` and magnitudes ``a`` (float64[m, levels])."""
+    """One candidate's feature vector float64[cfg.n_features(levels)] (see the module doc) from
+    its span's noise-unit magnitudes ``u`` and magnitudes ``a`` (float64[m, levels])."""
+    if cfg.features >= 2:
+        return _features_v2(u, a, tau, fs, cfg)
     levels = u.shape[1]
-    out = np.empty(CandidateConfig.n_features(levels))
+    out = np.empty(cfg.n_features(levels))
     peaks = u.argmax(axis=0)
     # Far above the noise, "how far" stops telling anything (a quiet sensor makes every
     # event huge): clipping keeps such events inside what the network was trained on.
@@ -252,4 +260,78 @@ def event_features(
     first = int(above[0]) if above.size else int(peaks[0])
     after, before = float(e[first:].sum()), float(e[:first].sum())
     out[-1] = (after - before) / (after + before + 1e-12)
+    return out
+
+
+ENERGY_WINDOWS = ((-40, -10), (-10, -2), (-2, 3), (3, 12), (12, 40), (40, 100))
+"""Windows (samples, from the finest scale's largest impact) of feature set 3's energy map."""
+RING_AT = (6, 36)
+"""Ring-down window after a scale's peak (samples): where a free rail end or a wheel still rings
+and a single impact (a crack, a spike) has died away."""
+PEAK_HALF = 3
+"""Half-width (samples) of the window around a peak that holds the impact itself."""
+
+
+def _features_v2(
+    u: FloatArray, a: FloatArray, tau: float, fs: float, cfg: CandidateConfig
+) -> FloatArray:
+    """Feature set 2: per scale j, (1) log(1 + peak u_j), relative to the running level;
+    (2) log10 peak |d_j| in model units (g), absolute; (3) the scale's share of the span's
+    energy (the spectrum's shape, free of gain and noise); (4) the ring-down: log10 of the
+    energy 6-36 samples after the scale's peak over the energy within 3 samples of it; (5) the
+    lag of the scale's peak after the finest scale's (s). Per candidate: log length (s), the
+    number of separate impacts (finest scale above tau, ``impact_gap`` apart; at most 10), the
+    coarsest scale's energy after its first impact minus before over the total, the interval
+    (s) from the first impact to the largest other one (the far end of a gap, a frog's nose
+    after its wing rail; 0 for one impact), and the coarsest scale's activity (mean u^2, log)
+    before the first impact (a joint's dip or a frog's ramp comes before the impact)."""
+    m, levels = u.shape
+    out = np.empty(cfg.n_features(levels))
+    peaks = a.argmax(axis=0)
+    uc = np.minimum(u, U_MAX)
+    e = a**2
+    total = e.sum(axis=0)
+    out[0:levels] = np.log1p(uc.max(axis=0))
+    out[levels : 2 * levels] = np.log10(a.max(axis=0) + 1e-6)
+    out[2 * levels : 3 * levels] = total / (total.sum() + 1e-300)
+    cs = np.vstack([np.zeros((1, levels)), np.cumsum(e, axis=0)])
+    for j in range(levels):
+        p = int(peaks[j])
+
+        def window(lo: int, hi: int, j: int = j) -> float:
+            lo, hi = min(max(lo, 0), m), min(max(hi, 0), m)
+            return float(cs[hi, j] - cs[lo, j])
+
+        at_peak = window(p - PEAK_HALF, p + PEAK_HALF + 1)
+        after = window(p + RING_AT[0], p + RING_AT[1])
+        out[3 * levels + j] = math.log10((after + 1e-12) / (at_peak + 1e-12))
+    out[4 * levels : 5 * levels] = (peaks - peaks[0]) / fs
+    above = np.flatnonzero(u[:, 0] >= tau)
+    n2 = 5 * levels + 5
+    out[n2 - 5] = math.log(m / fs)
+    first = int(above[0]) if above.size else int(peaks[0])
+    interval = 0.0
+    if above.size:
+        cuts = np.flatnonzero(np.diff(above) >= cfg.impact_gap) + 1
+        groups = np.split(above, cuts)
+        out[n2 - 4] = min(len(groups), 10)
+        if len(groups) > 1:
+            tops = [int(g[np.argmax(a[g, 0])]) for g in groups]
+            other = max(tops[1:], key=lambda k: a[k, 0])
+            interval = (other - tops[0]) / fs
+    else:
+        out[n2 - 4] = 0
+    coarse = e[:, -1]
+    after_e, before_e = float(coarse[first:].sum()), float(coarse[:first].sum())
+    out[n2 - 3] = (after_e - before_e) / (after_e + before_e + 1e-12)
+    out[n2 - 2] = interval
+    pre = uc[: max(first - PEAK_HALF, 0), -1]
+    out[n2 - 1] = math.log1p(float(np.mean(pre**2))) if pre.size else 0.0
+    if cfg.features == 3:
+        # The event's time-scale energy map: each scale's energy in windows around the finest
+        # scale's largest impact, as shares of that scale's energy (a shape, free of gain).
+        p0 = int(peaks[0])
+        for w, (lo, hi) in enumerate(ENERGY_WINDOWS):
+            lo_, hi_ = min(max(p0 + lo, 0), m), min(max(p0 + hi, 0), m)
+            out[n2 + w * levels : n2 + (w + 1) * levels] = (cs[hi_] - cs[lo_]) / (total + 1e-300)
     return out

@@ -12,7 +12,7 @@ of format version 1), and the score is the winning raw output.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -86,20 +86,32 @@ class Decision:
     raw argmax."""
 
     calibration: Calibration | None = None
-    point: OperatingPoint = OperatingPoint()
+    point: OperatingPoint = field(default_factory=OperatingPoint)
+
+    def probabilities(self, y: npt.ArrayLike) -> FloatArray | None:
+        """Calibrated class probabilities float64[n, 3] of outputs ``y``, or None without a
+        calibration."""
+        return None if self.calibration is None else self.calibration.probabilities(y)
+
+    def classify(self, y: npt.ArrayLike) -> tuple[npt.NDArray[np.int64], FloatArray]:
+        """Class indices (into :data:`CLASSES`) int64[n] and scores float64[n] of the outputs
+        ``y`` float64[n, 3]: the operating point on calibrated probabilities (the score is the
+        chosen class's probability), or the raw argmax and its output."""
+        ya = np.atleast_2d(np.asarray(y, dtype=np.float64))
+        rows = np.arange(ya.shape[0])
+        if self.calibration is None:
+            k = np.argmax(ya, axis=1).astype(np.int64)
+            return k, ya[rows, k]
+        p = self.calibration.probabilities(ya)
+        k = np.where(
+            p[:, 2] >= self.point.break_min, 2, np.where(p[:, 1] >= self.point.crack_min, 1, 0)
+        ).astype(np.int64)
+        return k, p[rows, k]
 
     def final(self, y: FloatArray) -> tuple[str, float]:
-        """The class of one candidate's outputs ``y`` float64[3], and its score (the
-        probability of that class, or the raw output without a calibration)."""
-        if self.calibration is None:
-            k = int(np.argmax(y))
-            return CLASSES[k], float(y[k])
-        p = self.calibration.probabilities(y)
-        if p[2] >= self.point.break_min:
-            return "break", float(p[2])
-        if p[1] >= self.point.crack_min:
-            return "crack", float(p[1])
-        return "none", float(p[0])
+        """The class of one candidate's outputs ``y`` float64[3], and its score."""
+        k, score = self.classify(y)
+        return CLASSES[int(k[0])], float(score[0])
 
     def early(self, y: FloatArray) -> tuple[str, float]:
         """An early look's call: "break" or "none" (an early look never calls a crack)."""

@@ -7,9 +7,33 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add the detection commands to the ``railfbg`` parser."""
+    h = sub.add_parser(
+        "evaluate-heldout",
+        help="evaluate on physics held out from training (folds by rail, supports, load, "
+        "bogie); Markdown + PNG report",
+        description=(
+            "Build (or reuse) the candidate tables of a randomised training and test corpus, "
+            "judge the model (default: train one on the whole training corpus) on every test "
+            "pass, then for each fold train without a region of the physics and judge on the "
+            "test passes inside it (railfbg.detect.heldout). Writes report.md and plots."
+        ),
+    )
+    h.add_argument("--train", type=Path, required=True, help="training corpus (randomised)")
+    h.add_argument("--test", type=Path, required=True, help="test corpus (randomised)")
+    h.add_argument("--model", type=Path, default=None, help="model .npz (default: train one)")
+    h.add_argument("-o", "--output", type=Path, required=True, help="report directory")
+    h.add_argument("--tables", type=Path, default=Path("out/tables"), help="table cache dir")
+    h.add_argument("--snr", type=str, default="100,30,10,6,3", help="white-noise SNRs")
+    h.add_argument("--hidden", type=int, default=300, help="Gaussian units (default 300)")
+    h.add_argument("--seed", type=int, default=0)
+    h.add_argument("-j", "--workers", type=int, default=None, help="processes (default: cores)")
+    h.set_defaults(handler=_evaluate_heldout)
+
     c = sub.add_parser(
         "corpus",
         help="simulate a training or test corpus of labelled passes",
@@ -23,6 +47,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     c.add_argument("-n", "--passes", type=int, default=1200, help="passes (default 1200)")
     c.add_argument("--split", choices=("train", "test"), default="train")
     c.add_argument("--seed", type=int, default=1, help="corpus seed (default 1)")
+    c.add_argument(
+        "--physics",
+        choices=("randomised", "presets"),
+        default="randomised",
+        help="randomised (default: every pass draws its rail, supports, sleepers, wheel, load "
+        "and suspension; speeds 3-45 m/s) or presets (the two freight presets, speed grid)",
+    )
     c.add_argument("-j", "--workers", type=int, default=None, help="processes (default: cores)")
     c.set_defaults(handler=_corpus)
 
@@ -60,6 +91,21 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     tr.add_argument("--thresholds", type=Path, default=None, help="bands JSON (paper features)")
     tr.add_argument("--hidden", type=int, default=100, help="Gaussian units (default 100)")
     tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument(
+        "--calibration-share",
+        type=float,
+        default=0.2,
+        help="share of passes held back to calibrate the scores and choose the operating "
+        "points (default 0.2; 0: raw argmax, no calibration)",
+    )
+    tr.add_argument(
+        "--table",
+        type=Path,
+        default=None,
+        help="cache the candidate table here (.npz): a rerun with the same corpus, features "
+        "and seed reuses it",
+    )
+    tr.add_argument("-j", "--workers", type=int, default=None, help="processes (default: cores)")
     tr.set_defaults(handler=_train)
 
     ev = sub.add_parser(
@@ -116,7 +162,10 @@ def _corpus(args: argparse.Namespace) -> int:
 
     if args.passes < 1 or (args.workers is not None and args.workers < 1):
         raise CommandError("--passes and --workers must be >= 1")
-    sweep = Sweep(passes(args.passes, args.seed, split=args.split), passes_per_shard=20)
+    sweep = Sweep(
+        passes(args.passes, args.seed, split=args.split, physics=args.physics),
+        passes_per_shard=20,
+    )
     manifest = run_sweep(sweep, args.output, workers=args.workers)
     print(f"{args.output}: {len(sweep.passes)} passes in {manifest['seconds']:.0f} s")
     if manifest["n_failed"]:
@@ -163,10 +212,20 @@ def _train(args: argparse.Namespace) -> int:
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise CommandError(f"{args.thresholds}: not a thresholds file ({exc})") from None
         fc = replace(fc, bands=bands)
-    passes = _passes(args.corpus)
+    if not 0.0 <= args.calibration_share < 1.0:
+        raise CommandError(f"--calibration-share must be in [0, 1), not {args.calibration_share}")
     try:
-        cfg = TrainConfig(features=fc, n_hidden=args.hidden, seed=args.seed)
-        det = train(passes, cfg, progress=bar(len(passes)))
+        cfg = TrainConfig(
+            features=fc,
+            n_hidden=args.hidden,
+            seed=args.seed,
+            calibration_share=args.calibration_share,
+        )
+        if fc.kind == "event" and (args.table is not None or len(args.corpus) == 1):
+            det = _train_cached(args, cfg)
+        else:
+            passes = _passes(args.corpus)
+            det = train(passes, cfg, progress=bar(len(passes)), workers=args.workers)
     except ValueError as exc:
         raise CommandError(str(exc)) from None
     det.save(args.output)
@@ -176,6 +235,36 @@ def _train(args: argparse.Namespace) -> int:
         f"({m['rows_crack']} crack, {m['rows_break']} break) in {m['seconds']:.0f} s"
     )
     return 0
+
+
+def _train_cached(args: argparse.Namespace, cfg: Any) -> Any:
+    """Event training through one corpus's candidate table (cached with --table)."""
+    from railfbg.cli import CommandError
+    from railfbg.detect import table
+    from railfbg.detect.training import train_table
+    from railfbg.progress import bar
+
+    if len(args.corpus) != 1:
+        raise CommandError("--table takes one corpus directory")
+    try:
+        n = int(json.loads((args.corpus[0] / "manifest.json").read_text())["n_passes"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise CommandError(f"{args.corpus[0]}: not a corpus ({exc})") from None
+    t = table.from_corpus(
+        args.corpus[0],
+        cfg.features,
+        cfg.variants(),
+        cache=args.table,
+        seed=cfg.seed,
+        response_s=cfg.response_s,
+        lead_s=cfg.lead_s,
+        workers=args.workers,
+        progress=bar(n),
+    )
+    det = train_table(t, cfg)
+    det.meta["corpus"] = str(args.corpus[0])
+    det.meta.setdefault("seconds", 0.0)
+    return det
 
 
 def _evaluate(args: argparse.Namespace) -> int:
@@ -219,6 +308,81 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _evaluate_heldout(args: argparse.Namespace) -> int:
+    from railfbg.cli import CommandError
+    from railfbg.detect import heldout, heldout_report, table
+    from railfbg.detect.dataset import SensorNoise
+    from railfbg.detect.detector import Detector
+    from railfbg.detect.rbf import ModelFileError
+    from railfbg.detect.training import TrainConfig, train_table
+    from railfbg.progress import bar
+
+    model = None
+    if args.model is not None:
+        try:
+            model = Detector.load(args.model)
+        except (FileNotFoundError, ModelFileError) as exc:
+            raise CommandError(str(exc)) from None
+    cfg = TrainConfig(n_hidden=args.hidden, seed=args.seed)
+    if model is not None:
+        cfg = TrainConfig(
+            features=model.features,
+            n_hidden=int(model.meta.get("config", {}).get("n_hidden", args.hidden)),
+            seed=int(model.meta.get("config", {}).get("seed", args.seed)),
+        )
+    snrs = _floats(args.snr, "--snr")
+    rng = np.random.default_rng([cfg.seed, 5])
+    variants = [table.Variant(None), *table.white(snrs)]
+    variants += [table.Variant(s, SensorNoise.draw(rng)) for s in (30.0, 10.0)]
+    tables = args.tables
+    tables.mkdir(parents=True, exist_ok=True)
+
+    def load(d: Path, vs: list[table.Variant], name: str, seed: int) -> table.Table:
+        try:
+            n = int(json.loads((d / "manifest.json").read_text())["n_passes"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise CommandError(f"{d}: not a corpus ({exc})") from None
+        print(f"{name}: candidate table of {n} passes x {len(vs)} variants")
+        try:
+            return table.from_corpus(
+                d,
+                cfg.features,
+                vs,
+                cache=tables / f"{name}.npz",
+                seed=seed,
+                response_s=cfg.response_s,
+                lead_s=cfg.lead_s,
+                workers=args.workers,
+                progress=bar(n),
+            )
+        except ValueError as exc:
+            raise CommandError(str(exc)) from None
+
+    train = load(args.train, cfg.variants(), "train", cfg.seed)
+    test = load(args.test, variants, "test", cfg.seed + 1)
+    if model is None:
+        print("training on every training pass")
+        model = train_table(train, cfg)
+    inside = heldout.outcomes(model, test)
+    folds = heldout.run_folds(train, test, cfg, progress=lambda f: print(f"fold: {f}"))
+    notes = [
+        f"Training corpus `{args.train}` ({len({r['pass'] for r in train.runs})} passes x "
+        f"{len(cfg.variants())} noise variants, randomised physics), test corpus `{args.test}` "
+        f"({len({r['pass'] for r in test.runs})} passes, other seeds) at SNR clean, "
+        f"{', '.join(f'{s:g}' for s in snrs)} (white noise, an ideal sensor) and 30 and 10 "
+        "read by random sensors (gain, coloured noise, spikes). SNR is the power ratio of the "
+        "pass's noise-free acceleration to the noise. A detection is an event within 3 m of a "
+        "defect; breaks count from 10 mm (the goals'), cracks and squats of every size.",
+    ]
+    fold_notes = {f.name: f.what for f in heldout.FOLDS if f.name in folds}
+    md = heldout_report.write(inside, folds, model.meta, args.output, notes, fold_notes)
+    pooled = [o for outs, _, _ in folds.values() for o in outs]
+    for goal, reached, met in heldout_report.goal_rows(pooled):
+        print(f"  {goal}: {reached} ({'met' if met else 'NOT met'})")
+    print(md)
+    return 0
+
+
 def _model_info(args: argparse.Namespace) -> int:
     from railfbg.cli import CommandError
     from railfbg.detect.detector import DEFAULT_MODEL, FORMAT, VERSION
@@ -226,7 +390,7 @@ def _model_info(args: argparse.Namespace) -> int:
 
     path = args.model or DEFAULT_MODEL
     try:
-        _, meta = load_npz(path, FORMAT, VERSION)
+        _, meta = load_npz(path, FORMAT, (1, VERSION))
     except (FileNotFoundError, ModelFileError) as exc:
         raise CommandError(str(exc)) from None
     print(json.dumps(meta, indent=1))

@@ -112,7 +112,7 @@ class FeatureConfig:
     def n_features(self) -> int:
         if self.kind == "paper":
             return 1 + self.levels
-        return CandidateConfig.n_features(self.levels)
+        return self.candidates.n_features(self.levels)
 
     @property
     def lag(self) -> int:
@@ -136,5 +136,6 @@ class FeatureConfig:
         if "candidates" in fc:
             cc = dict(fc["candidates"])
             cc["noise"] = NoiseConfig(**cc.get("noise", {}))
+            cc.setdefault("features", 1)  # files written before feature set 2 named none
             fc["candidates"] = CandidateConfig(**cc)
         return cls(**fc)

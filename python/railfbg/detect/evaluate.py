@@ -63,6 +63,9 @@ class Outcome:
     early_feature_alarm: bool = False
     early_plain_alarms: int = 0
     early_latency_s: float = float("nan")
+    variant: str = "white"
+    """The sensor: "white" (ideal, white noise at ``snr``) or "sensor" (a random gain, noise
+    colour and spikes: railfbg.detect.dataset.SensorNoise)."""
 
 
 @dataclass
@@ -103,14 +106,48 @@ def judge(
     reported_s: Sequence[float],
 ) -> Outcome:
     """Match one pass's events to its items."""
-    used = np.zeros(len(events), dtype=bool)
-    pos = np.array([e.position_m for e in events])
-    truth, kind, size, predicted, loc, latency = "none", None, math.nan, "none", math.nan, math.nan
+    t_meet = {
+        i: float(np.interp(item["start"], p.x, np.arange(p.x.size) / p.fs))
+        for i, item in enumerate(p.items)
+    }
+    return match(
+        p.items,
+        float(p.x[0]),
+        float(p.x[-1]),
+        np.array([e.position_m for e in events]),
+        [e.kind for e in events],
+        np.array([e.score for e in events]),
+        index=index,
+        snr=snr,
+        speed=p.speed,
+        radius_m=radius_m,
+        latency=lambda item, best: reported_s[best] - t_meet[item],
+    )
+
+
+def match(
+    items: Sequence[Mapping[str, Any]],
+    x0: float,
+    x1: float,
+    pos: FloatArray,
+    kinds: Sequence[str],
+    scores: FloatArray,
+    *,
+    index: int,
+    snr: float,
+    speed: float,
+    radius_m: float,
+    latency: Callable[[int, int], float] | None = None,
+) -> Outcome:
+    """The outcome of events at positions ``pos`` (m) with ``kinds`` and ``scores`` on a pass
+    from ``x0`` to ``x1`` (m) over ``items`` (see the module doc); ``latency(item, event)``
+    gives a detection's latency (s) when known."""
+    used = np.zeros(len(kinds), dtype=bool)
+    truth, kind, size, predicted, loc, lat = "none", None, math.nan, "none", math.nan, math.nan
     feature_alarm = False
     feature_kind = None
     covered = 0.0
-    strongest: tuple[float, str] | None = None
-    for item in p.items:
+    for i_item, item in enumerate(items):
         lo, hi = item["start"] - radius_m, item["end"] + radius_m
         covered += hi - lo
         near = (pos >= lo) & (pos <= hi) if pos.size else np.zeros(0, dtype=bool)
@@ -122,21 +159,17 @@ def judge(
             continue
         truth, kind, size = cls, item["kind"], _size(item)
         if near.any():
-            best = max((int(i) for i in np.flatnonzero(near)), key=lambda i: events[i].score)
-            predicted = events[best].kind
+            best = max((int(i) for i in np.flatnonzero(near)), key=lambda i: scores[i])
+            predicted = kinds[best]
             loc = float(np.min(np.abs(pos[near] - item["start"])))
-            t_meet = float(np.interp(item["start"], p.x, np.arange(p.x.size) / p.fs))
-            latency = reported_s[best] - t_meet
-    for e in events:
-        if truth == "none" and (strongest is None or e.score > strongest[0]):
-            strongest = (e.score, e.kind)
-    if truth == "none" and strongest is not None:
-        predicted = strongest[1]
-    distance = float(p.x[-1] - p.x[0])
+            if latency is not None:
+                lat = latency(i_item, best)
+    if truth == "none" and len(kinds):
+        predicted = kinds[int(np.argmax(scores))]
     return Outcome(
         pass_index=index,
         snr=snr,
-        speed=p.speed,
+        speed=speed,
         truth=truth,
         item_kind=kind,
         size_m=size,
@@ -145,8 +178,8 @@ def judge(
         feature_kind=feature_kind,
         feature_alarm=feature_alarm,
         plain_alarms=int((~used).sum()),
-        plain_m=max(distance - covered, 0.0),
-        latency_s=latency,
+        plain_m=max(x1 - x0 - covered, 0.0),
+        latency_s=lat,
     )
 
 

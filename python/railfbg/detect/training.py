@@ -25,7 +25,15 @@ import numpy as np
 import numpy.typing as npt
 
 from railfbg.detect.backend import RowStream
+from railfbg.detect.calibrate import (
+    AlarmBudget,
+    choose_point,
+    finite_rows,
+    fit_calibration,
+    zones,
+)
 from railfbg.detect.candidates import Candidate, CandidateStream
+from railfbg.detect.classes import Decision
 from railfbg.detect.config import FeatureConfig
 from railfbg.detect.corpus import Pass
 from railfbg.detect.dataset import PAPER_SNRS, add_noise, targets
@@ -33,6 +41,7 @@ from railfbg.detect.detector import Detector
 from railfbg.detect.events import EventRule
 from railfbg.detect.features import ScaleStream
 from railfbg.detect.rbf import RBFNetwork
+from railfbg.detect.table import Table, Variant, build, training_variants, white
 
 FloatArray = npt.NDArray[np.float64]
 G = 9.80665
@@ -62,9 +71,23 @@ class TrainConfig:
     max_rows: int = 300_000
     early: bool = True
     """Also fit the early network (event features only)."""
+    sensors: bool = True
+    """Event features: each pass's variants read by a random sensor (gain +-20 %, coloured
+    noise, spikes: railfbg.detect.dataset.SensorNoise) rather than an ideal one."""
+    calibration_share: float = 0.2
+    """Event features: the share of passes held back from the networks to fit the calibration
+    and choose the operating points on (0: uncalibrated argmax)."""
+    budget: AlarmBudget = field(default_factory=AlarmBudget)
+    """The false-alarm rates the operating points are chosen for."""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    def variants(self) -> list[Variant]:
+        """The noise variants every training pass is run at."""
+        if not self.sensors:
+            return white(self.snrs)
+        return training_variants(np.random.default_rng([self.seed, 77]), self.snrs)
 
 
 def pass_rows(
@@ -191,32 +214,123 @@ def train(
     passes: Iterable[Pass],
     config: TrainConfig | None = None,
     progress: Callable[[int], None] | None = None,
+    workers: int | None = 1,
 ) -> Detector:
-    """A detector trained on ``passes``; reproducible from ``config.seed`` and the passes."""
+    """A detector trained on ``passes``; reproducible from ``config.seed`` and the passes.
+    Event features go through a candidate table (railfbg.detect.table, built on ``workers``
+    processes) and :func:`train_table`; the paper's per-sample rows through :func:`select_rows`."""
     cfg = config or TrainConfig()
+    if cfg.features.kind == "event":
+        t0 = time.perf_counter()
+        ps = list(passes)
+        table = build(
+            ps,
+            cfg.features,
+            cfg.variants(),
+            seed=cfg.seed,
+            response_s=cfg.response_s,
+            lead_s=cfg.lead_s,
+            workers=workers,
+            progress=progress,
+        )
+        digest = hashlib.sha256()
+        for p in ps:
+            digest.update(json.dumps(p.scenario, sort_keys=True).encode())
+        det = train_table(table, cfg)
+        det.meta["corpus_sha256"] = digest.hexdigest()
+        det.meta["seconds"] = round(time.perf_counter() - t0, 1)
+        return det
     t0 = time.perf_counter()
     rows = select_rows(passes, cfg, progress)
     manifest = rows.manifest
-
-    def fit(x: FloatArray, y: FloatArray) -> RBFNetwork:
-        return RBFNetwork.fit(
-            x,
-            y,
-            n_hidden=cfg.n_hidden,
-            p_nearest=cfg.p_nearest,
-            ridge=cfg.ridge,
-            seed=cfg.seed,
-            balance=cfg.balance,
-        )
-
-    net = fit(rows.x, rows.y)
-    early = None
-    if cfg.early and rows.early is not None:
-        has = np.all(np.isfinite(rows.early), axis=1)
-        # Every class must be there for a per-class fit (a tiny corpus may lack one).
-        if has.any() and np.all(rows.y[has].sum(axis=0) > 0):
-            early = fit(rows.early[has], rows.y[has])
-            manifest["rows_early"] = int(has.sum())
+    net = _fit(rows.x, rows.y, cfg)
     manifest["seconds"] = round(time.perf_counter() - t0, 1)
-    manifest["config"] = {k: v for k, v in cfg.to_dict().items() if k not in ("features", "rule")}
-    return Detector(net, cfg.features, cfg.rule, manifest, early)
+    manifest["config"] = _config_meta(cfg)
+    return Detector(net, cfg.features, cfg.rule, manifest)
+
+
+def _fit(x: FloatArray, y: FloatArray, cfg: TrainConfig) -> RBFNetwork:
+    return RBFNetwork.fit(
+        x,
+        y,
+        n_hidden=cfg.n_hidden,
+        p_nearest=cfg.p_nearest,
+        ridge=cfg.ridge,
+        seed=cfg.seed,
+        balance=cfg.balance,
+    )
+
+
+def _config_meta(cfg: TrainConfig) -> dict[str, Any]:
+    return {k: v for k, v in cfg.to_dict().items() if k not in ("features", "rule")}
+
+
+def calibration_passes(passes: npt.ArrayLike, share: float, seed: int) -> npt.NDArray[np.bool_]:
+    """Which pass indices are held back for calibration (a seeded share of them)."""
+    pa = np.asarray(passes, dtype=np.int64)
+    if share <= 0:
+        return np.zeros(pa.size, dtype=bool)
+    u = np.array([np.random.default_rng([seed, 91, int(p)]).random() for p in pa])
+    return u < share
+
+
+def train_table(table: Table, config: TrainConfig | None = None) -> Detector:
+    """An event detector from a candidate table: both networks fitted on the passes not held
+    back, the calibrations and operating points (for ``config.budget``) on those held back.
+    Class targets are one-hot (none, crack, break)."""
+    cfg = config or TrainConfig()
+    if table.x.shape[0] == 0:
+        raise ValueError("no training candidates")
+    pass_of_run = np.array([r["pass"] for r in table.runs], dtype=np.int64)
+    held = calibration_passes(pass_of_run, cfg.calibration_share, cfg.seed)[table.run]
+    fit_rows = ~held
+    rng = np.random.default_rng(cfg.seed)
+    idx = np.flatnonzero(fit_rows)
+    if idx.size > cfg.max_rows:
+        idx = np.sort(rng.choice(idx, cfg.max_rows, replace=False))
+    onehot = np.eye(3)[table.label]
+    counts = np.bincount(table.label[idx], minlength=3)
+    if np.any(counts == 0):
+        raise ValueError(f"every class needs training candidates (none, crack, break: {counts})")
+    net = _fit(table.x[idx], onehot[idx], cfg)
+    early = None
+    has = finite_rows(table.early)
+    eidx = idx[has[idx]]
+    if cfg.early and eidx.size and np.all(np.bincount(table.label[eidx], minlength=3) > 0):
+        early = _fit(table.early[eidx], onehot[eidx], cfg)
+    manifest: dict[str, Any] = {
+        "passes": int(np.unique(pass_of_run).size),
+        "runs": len(table.runs),
+        "rows": int(idx.size),
+        "rows_crack": int(counts[1]),
+        "rows_break": int(counts[2]),
+        "variants": table.meta.get("variants", []),
+    }
+    decision, early_decision = Decision(), Decision()
+    if held.any():
+        cal = table.select_runs(
+            lambda r: bool(calibration_passes([r["pass"]], cfg.calibration_share, cfg.seed)[0])
+        )
+        z = zones(cal)
+        c = fit_calibration(net.predict(cal.x), cal.label)
+        point, reached = choose_point(c.probabilities(net.predict(cal.x)), z, cfg.budget)
+        decision = Decision(c, point)
+        manifest["calibration"] = {
+            "passes": int(np.unique([r["pass"] for r in cal.runs]).size),
+            "rows": int(cal.x.shape[0]),
+            "final": reached,
+        }
+        if early is not None:
+            ok = finite_rows(cal.early)
+            if ok.any() and np.all(np.bincount(cal.label[ok], minlength=3) > 0):
+                ce = fit_calibration(early.predict(cal.early[ok]), cal.label[ok])
+                pe = np.zeros((cal.x.shape[0], 3))
+                pe[ok] = ce.probabilities(early.predict(cal.early[ok]))
+                pe[~ok, 0] = 1.0
+                epoint, ereached = choose_point(pe, z, cfg.budget)
+                early_decision = Decision(ce, epoint)
+                manifest["calibration"]["early"] = ereached
+    if early is not None:
+        manifest["rows_early"] = int(eidx.size)
+    manifest["config"] = _config_meta(cfg)
+    return Detector(net, cfg.features, cfg.rule, manifest, early, decision, early_decision)

@@ -165,6 +165,30 @@ PRESETS: dict[str, Preset] = {
 DEFAULT_PRESET = "freight_loaded"
 
 
+@dataclass(frozen=True)
+class RailSection:
+    """A rail's cross-section: ``area`` (m^2) and ``second_moment`` about the horizontal axis
+    (m^4); its mass per metre follows from the steel's density."""
+
+    area: float
+    second_moment: float
+
+    def overrides(self) -> dict[str, float]:
+        """Scenario ``overrides`` that put this section in the track."""
+        return {"track.area": self.area, "track.second_moment": self.second_moment}
+
+
+# Published section properties (EN 13674-1 for the UIC/EN profiles; AREMA for the RE and the
+# ARA-A sections, converted from in^2 and in^4).
+RAIL_SECTIONS: dict[str, RailSection] = {
+    "UIC60": RailSection(7.670e-3, 30.55e-6),  # 60E1, 60.2 kg/m
+    "136RE": RailSection(8.613e-3, 39.50e-6),  # 67.6 kg/m: 13.35 in^2, 94.9 in^4
+    "UIC54": RailSection(6.977e-3, 23.46e-6),  # 54E1, 54.8 kg/m
+    "115RE": RailSection(7.258e-3, 27.30e-6),  # 56.9 kg/m: 11.25 in^2, 65.6 in^4
+    "90ARA": RailSection(5.697e-3, 16.11e-6),  # 90 lb ARA-A, 44.6 kg/m: 8.83 in^2, 38.7 in^4
+}
+
+
 def get_preset(name: str) -> Preset:
     """The preset called ``name``; a ValueError lists the known names otherwise."""
     try:

@@ -25,6 +25,8 @@ FloatArray = NDArray[np.float64]
 
 # Depth given to an open gap: deeper than a wheel sinks into a 150 mm gap (g^2 / 8r = 5.8 mm).
 GAP_DEPTH = 0.01
+# A break's height step settles back over this length of the far rail (m): the rail bends it out.
+STEP_RECOVERY = 1.5
 
 LABELS: tuple[str, ...] = ("none", *ITEM_KINDS)
 
@@ -34,6 +36,8 @@ def item_extent(item: TrackItem) -> float:
     k = item.kind
     if k == "break":
         return item.param("gap")
+    if k == "wheel_flat":
+        return (item.param("count") - 1) * item.param("circumference") + item.param("length")
     if k == "battered_joint":
         return 2 * item.param("length") + item.param("gap")
     if k in ("dipped_joint", "bolted_joint"):
@@ -86,7 +90,23 @@ def item_depth(item: TrackItem, x: FloatArray) -> FloatArray:
         d[down] = depth * s[down] / (2 * length / 3)
         up = (s >= 2 * length / 3) & (s <= length)
         d[up] = depth * (length - s[up]) / (length / 3)
-    # "break" is structural: the rail is cut, not profiled.
+    elif k == "wheel_flat":
+        # A worn (rounded) flat of chord `length`: the haversine dip the wheel centre makes,
+        # once a turn.
+        length, depth, turn = item.param("length"), item.param("depth"), item.param("circumference")
+        for n in range(int(item.param("count"))):
+            sn = s - n * turn
+            inside = (sn >= 0) & (sn <= length)
+            d[inside] += 0.5 * depth * (1 - np.cos(2 * np.pi * sn[inside] / length))
+    elif k == "break":
+        # The rail is cut (the mesh carries it) or, held in line, has a gap in its running
+        # surface; either way the far end may stand `step` lower, settling over STEP_RECOVERY.
+        gap, step = item.param("gap"), item.param("step")
+        far = s - gap
+        after = far >= 0
+        d[after] += step * np.clip(1.0 - far[after] / STEP_RECOVERY, 0.0, 1.0)
+        if item.held:
+            d[(s > 0) & (s < gap)] = GAP_DEPTH
     return d
 
 
@@ -219,9 +239,9 @@ def build_profile(
         depth += item_depth(item, x)
     if background is not None:
         depth += background
-    # Inside a rail break the rail is cut: the mesh, not the profile, carries it.
+    # Inside a cut rail's gap there is no rail: the mesh, not the profile, carries it.
     for item in items:
-        if item.kind == "break":
+        if item.kind == "break" and not item.held:
             gap = (x > item.position) & (x < item.position + item.param("gap"))
             depth[gap] = depth[~gap][np.searchsorted(np.flatnonzero(~gap), np.flatnonzero(gap)) - 1]
     centre, contact = wheel_envelope(x, depth, radius)

@@ -47,13 +47,18 @@ else:  # pragma: no cover
 ITEM_KINDS: dict[str, tuple[str, dict[str, float]]] = {
     "crack": ("defect", {"depth": 1.0e-3, "length": 0.02}),
     "squat": ("defect", {"depth": 0.5e-3, "length": 0.04}),
-    "break": ("defect", {"gap": 0.05}),
+    "break": ("defect", {"gap": 0.05, "step": 0.0}),
     "battered_joint": ("defect", {"gap": 0.008, "depth": 1.5e-3, "length": 0.08}),
     "dipped_joint": ("defect", {"gap": 0.008, "angle": 0.005, "length": 1.0}),
     "bolted_joint": ("feature", {"gap": 0.006, "step": 0.3e-3, "angle": 0.003, "length": 1.0}),
     "frog": ("feature", {"depth": 2.0e-3, "length": 0.45}),
     "switch": ("feature", {"depth": 1.0e-3, "length": 0.6}),
     "corrugation": ("feature", {"depth": 0.1e-3, "length": 2.0, "wavelength": 0.05}),
+    # A flat on the wheel: it strikes the rail once a turn, ``count`` times from ``position``.
+    "wheel_flat": (
+        "feature",
+        {"depth": 0.3e-3, "length": 0.05, "circumference": 3.032, "count": 8.0},
+    ),
 }
 
 # Ranges a value must fall in (a wrong unit, mm for m, lands outside).
@@ -64,6 +69,8 @@ _RANGES: dict[str, tuple[float, float]] = {
     "angle": (0.0, 0.1),
     "step": (-0.01, 0.01),
     "wavelength": (0.01, 5.0),
+    "circumference": (1.5, 4.5),
+    "count": (1.0, 1000.0),
 }
 
 
@@ -73,7 +80,11 @@ class TrackItem:
 
     Parameters not given take the defaults of ``ITEM_KINDS[kind]``. ``depth`` (m) is how far
     the surface lies below nominal; ``gap`` (m) a joint or break opening; ``angle`` (rad) a dip
-    angle; ``step`` (m) the height by which the far rail end lies below the near one.
+    angle; ``step`` (m) the height by which the far rail end lies below the near one (negative:
+    above, the wheel strikes it). A break's rail is cut into two free-ended beams, unless
+    ``held`` (the ends held in line, e.g. by a clamp or the fastenings either side: the rail
+    stays continuous in bending and only its running surface has the gap). A ``wheel_flat``
+    recurs every ``circumference`` m of travel, ``count`` times.
     """
 
     kind: str
@@ -84,6 +95,9 @@ class TrackItem:
     angle: float | None = None
     step: float | None = None
     wavelength: float | None = None
+    circumference: float | None = None
+    count: float | None = None
+    held: bool | None = None
 
     def param(self, name: str) -> float:
         value = getattr(self, name)
@@ -148,6 +162,9 @@ class Scenario:
     irregularity: Irregularity | None = None
     numerics: Numerics = field(default_factory=Numerics)
     overrides: dict[str, float] = field(default_factory=dict)
+    tags: dict[str, Any] = field(default_factory=dict)
+    """Free labels carried with the pass (strings and numbers; the simulation ignores them):
+    a randomised corpus records what it drew here, for held-out evaluation."""
 
     @property
     def sim_duration(self) -> float:
@@ -182,7 +199,9 @@ class Scenario:
                 check_number(f"{where}.{name}", item.param(name), lo, hi)
             if item.kind == "break" and not 0.005 <= item.param("gap") <= 0.15:
                 raise ValueError(f"{where}.gap must be in [0.005, 0.15] m, got {item.gap!r}")
-        breaks = sorted(it.position for it in self.items if it.kind == "break")
+            if item.held is not None and (item.kind != "break" or not isinstance(item.held, bool)):
+                raise ValueError(f"{where}.held: true or false, and only for a break")
+        breaks = sorted(it.position for it in self.items if it.kind == "break" and not it.held)
         for b0, b1 in itertools.pairwise(breaks):
             if b1 - b0 < 1.0:
                 raise ValueError(f"items: breaks at {b0} m and {b1} m are closer than 1 m")
@@ -243,6 +262,11 @@ class Scenario:
         check_number("numerics.profile_step", nm.profile_step, 1e-4, 0.01)
         check_number("numerics.window_behind", nm.window_behind, 2.0, 1e4)
         check_number("numerics.window_ahead", nm.window_ahead, 2.0, 1e4)
+        if not isinstance(self.tags, dict) or not all(
+            isinstance(k, str) and isinstance(v, (str, int, float, bool))
+            for k, v in self.tags.items()
+        ):
+            raise ValueError(f"tags must map names to strings or numbers, got {self.tags!r}")
         for key in self.overrides:
             if key.split(".", 1)[0] not in ("vehicle", "track") or "." not in key:
                 raise ValueError(

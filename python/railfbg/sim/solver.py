@@ -100,7 +100,11 @@ def build_model(scenario: Scenario) -> Model:
     x_last = x_first + scenario.speed * duration
     margin = (max(nm.window_behind, nm.window_ahead, nm.margin_bays) + 1) * bay
     x_lo, x_hi = x_first - margin, x_last + margin
-    breaks = [(it.position, it.param("gap")) for it in scenario.items if it.kind == "break"]
+    breaks = [
+        (it.position, it.param("gap"))
+        for it in scenario.items
+        if it.kind == "break" and not it.held
+    ]
     mesh = build_mesh(track, x_lo, x_hi, breaks, nm.elements_per_bay)
     background = None
     if scenario.irregularity is not None:
@@ -273,6 +277,7 @@ def simulate(scenario: Scenario) -> SimResult:
             "start": it.position,
             "end": it.position + item_extent(it),
             "params": {k: it.param(k) for k in sorted(_param_names(it.kind))},
+            **({"held": True} if it.held else {}),
         }
         for it in scenario.items
     ]

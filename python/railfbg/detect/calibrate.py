@@ -1,0 +1,204 @@
+"""Calibrated scores and operating points, fitted on passes the networks were not trained on.
+
+Calibration: a multinomial logistic map from a network's three outputs to class probabilities
+(``p = softmax(W y + b)``, railfbg.detect.classes.Calibration), fitted by maximum likelihood with
+a small L2 penalty on the calibration candidates. Its reliability is measured (reliability
+curve, Brier score) on physics held out from training (railfbg.detect.heldout).
+
+Operating points: the false-alarm rates a maintenance team can live with are stated up front
+(:class:`AlarmBudget`: alarms per 1000 track features passed and per 100 km of plain track, for
+breaks and for cracks), and each class's probability threshold is the lowest that keeps its
+alarms on the calibration passes within them: the most recall the budget allows. A break is
+decided first (its threshold alone sets its alarms); cracks are then called among what is not a
+break. Both thresholds, the budget and the rates reached are written into the model file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import scipy.optimize
+
+from railfbg.detect.classes import Calibration, OperatingPoint, softmax
+from railfbg.detect.evaluate import DEFECT_CLASS
+from railfbg.detect.table import Table
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+ZONES = ("plain", "feature", "defect")
+
+
+@dataclass(frozen=True)
+class AlarmBudget:
+    """False alarms allowed per class: per 1000 track features passed and per 100 km of plain
+    track, on one axle box without a track map. The defaults share issue 14's goals (50 per
+    1000 features, 10 per 100 km) equally between breaks and cracks."""
+
+    break_per_1000_features: float = 25.0
+    break_per_100km: float = 5.0
+    crack_per_1000_features: float = 25.0
+    crack_per_100km: float = 5.0
+
+
+def fit_calibration(y: npt.ArrayLike, labels: npt.ArrayLike, l2: float = 1e-3) -> Calibration:
+    """The multinomial logistic calibration of outputs ``y`` float64[n, 3] to ``labels``
+    int64[n] (0 none, 1 crack, 2 break); starts from the identity (the raw outputs)."""
+    ya = np.asarray(y, dtype=np.float64)
+    lab = np.asarray(labels, dtype=np.int64)
+    if ya.ndim != 2 or ya.shape[1] != 3 or lab.shape != (ya.shape[0],) or ya.shape[0] == 0:
+        raise ValueError("calibration needs outputs float64[n, 3] and n labels")
+    onehot = np.eye(3)[lab]
+    n = ya.shape[0]
+
+    def loss(theta: FloatArray) -> tuple[float, FloatArray]:
+        w, b = theta[:9].reshape(3, 3), theta[9:]
+        p = softmax(ya @ w.T + b)
+        nll = -float(np.sum(onehot * np.log(np.maximum(p, 1e-300)))) / n
+        g = (p - onehot) / n  # d loss / d logits
+        gw = g.T @ ya + 2 * l2 * w
+        gb = g.sum(axis=0)
+        return nll + l2 * float(np.sum(w**2)), np.concatenate([gw.ravel(), gb])
+
+    theta0 = np.concatenate([np.eye(3).ravel() * 3.0, np.zeros(3)])
+    res = scipy.optimize.minimize(loss, theta0, jac=True, method="L-BFGS-B")
+    w, b = res.x[:9].reshape(3, 3), res.x[9:]
+    return Calibration(tuple(tuple(float(v) for v in r) for r in w), tuple(float(v) for v in b))
+
+
+def brier(p: npt.ArrayLike, labels: npt.ArrayLike) -> float:
+    """The multiclass Brier score: mean over rows of sum_k (p_k - [label == k])^2."""
+    pa = np.asarray(p, dtype=np.float64)
+    onehot = np.eye(pa.shape[1])[np.asarray(labels, dtype=np.int64)]
+    return float(np.mean(np.sum((pa - onehot) ** 2, axis=1)))
+
+
+def reliability(
+    p: npt.ArrayLike, hit: npt.ArrayLike, bins: int = 10
+) -> list[tuple[float, float, int]]:
+    """Reliability curve of probabilities ``p`` for events ``hit`` (bool): per bin of ``p``,
+    (mean predicted, observed frequency, count); empty bins left out."""
+    pa = np.asarray(p, dtype=np.float64)
+    ha = np.asarray(hit, dtype=bool)
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    k = np.clip(np.searchsorted(edges, pa, side="right") - 1, 0, bins - 1)
+    out = []
+    for b in range(bins):
+        m = k == b
+        if m.any():
+            out.append((float(pa[m].mean()), float(ha[m].mean()), int(m.sum())))
+    return out
+
+
+@dataclass(frozen=True)
+class Zones:
+    """Where each candidate of a table lies: ``zone`` int64[n] (index into :data:`ZONES`: near
+    no item, near a track feature, near a defect), ``feature_run`` int64[n] (its run where the
+    zone is a feature, else -1); the number of feature passes (runs with a feature) and the
+    plain track covered (km) over all runs."""
+
+    zone: IntArray
+    feature_run: IntArray
+    n_feature_runs: int
+    plain_km: float
+
+
+def zones(table: Table, radius_m: float = 3.0) -> Zones:
+    """Each candidate's zone (see :class:`Zones`), with the evaluation's matching radius."""
+    zone = np.zeros(table.run.size, dtype=np.int64)
+    feature_run = np.full(table.run.size, -1, dtype=np.int64)
+    plain_m = 0.0
+    n_feat = 0
+    order = np.argsort(table.run, kind="stable")
+    bounds = np.searchsorted(table.run[order], np.arange(len(table.runs) + 1))
+    for r, run in enumerate(table.runs):
+        rows = order[bounds[r] : bounds[r + 1]]
+        pos = table.position[rows]
+        covered = 0.0
+        has_feature = False
+        for item in run["items"]:
+            lo, hi = item["start"] - radius_m, item["end"] + radius_m
+            covered += hi - lo
+            near = (pos >= lo) & (pos <= hi)
+            if item["kind"] in DEFECT_CLASS:
+                zone[rows[near]] = 2
+            else:
+                has_feature = True
+                sel = rows[near & (zone[rows] < 2)]
+                zone[sel] = 1
+                feature_run[sel] = r
+        n_feat += has_feature
+        plain_m += max(run["x1"] - run["x0"] - covered, 0.0)
+    return Zones(zone, feature_run, n_feat, plain_m / 1000.0)
+
+
+def _lowest_threshold(
+    scores: FloatArray, z: Zones, eligible: npt.NDArray[np.bool_], per_1000: float, per_100km: float
+) -> tuple[float, float, float]:
+    """The lowest threshold t in (0, 1] with alarms (``scores >= t`` among ``eligible`` rows)
+    within both budgets, and the two rates reached there."""
+    plain = eligible & (z.zone == 0)
+    feat = eligible & (z.zone == 1)
+    cands = np.unique(np.concatenate([[1.0], scores[plain | feat]]))
+    plain_s = np.sort(scores[plain])
+    # A feature pass alarms when any of its candidates does: its highest score decides.
+    runs = z.feature_run[feat]
+    top = np.full(max(len(np.unique(runs)), 0), 0.0)
+    if runs.size:
+        uniq, inv = np.unique(runs, return_inverse=True)
+        top = np.zeros(uniq.size)
+        np.maximum.at(top, inv, scores[feat])
+    top.sort()
+
+    def rates(t: float) -> tuple[float, float]:
+        n_plain = plain_s.size - int(np.searchsorted(plain_s, t, side="left"))
+        n_feat = top.size - int(np.searchsorted(top, t, side="left"))
+        f = 1000.0 * n_feat / z.n_feature_runs if z.n_feature_runs else 0.0
+        p = 100.0 * n_plain / z.plain_km if z.plain_km > 0 else 0.0
+        return f, p
+
+    # Rates only fall as t rises: bisect over the candidate thresholds.
+    lo, hi = 0, cands.size - 1
+    while lo < hi:
+        mid = (lo + hi) // 2
+        f, p = rates(float(cands[mid]))
+        if f <= per_1000 and p <= per_100km:
+            hi = mid
+        else:
+            lo = mid + 1
+    t = max(float(cands[lo]), 1e-6)
+    f, p = rates(t)
+    return t, f, p
+
+
+def choose_point(
+    p: FloatArray, z: Zones, budget: AlarmBudget
+) -> tuple[OperatingPoint, dict[str, Any]]:
+    """The operating point for calibrated probabilities ``p`` float64[n, 3] of a table's
+    candidates in zones ``z`` (module doc), and what it reaches on them."""
+    everyone = np.ones(p.shape[0], dtype=bool)
+    tb, fb, pb = _lowest_threshold(
+        p[:, 2], z, everyone, budget.break_per_1000_features, budget.break_per_100km
+    )
+    not_break = p[:, 2] < tb
+    tc, fc, pc = _lowest_threshold(
+        p[:, 1], z, not_break, budget.crack_per_1000_features, budget.crack_per_100km
+    )
+    reached = {
+        "budget": asdict(budget),
+        "break_per_1000_features": round(fb, 2),
+        "break_per_100km": round(pb, 2),
+        "crack_per_1000_features": round(fc, 2),
+        "crack_per_100km": round(pc, 2),
+        "feature_passes": z.n_feature_runs,
+        "plain_km": round(z.plain_km, 1),
+    }
+    return OperatingPoint(break_min=tb, crack_min=tc), reached
+
+
+def finite_rows(x: FloatArray) -> npt.NDArray[np.bool_]:
+    """Rows of ``x`` with every value finite (an early look exists)."""
+    return np.all(np.isfinite(x), axis=1) if x.size else np.zeros(x.shape[0], dtype=bool)
