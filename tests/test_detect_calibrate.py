@@ -77,6 +77,8 @@ def test_lowest_threshold_keeps_the_budget_and_no_lower_one_does() -> None:
     assert fl > 25.0 or pl > 5.0
     # choose_point: a break threshold first, then cracks among the rest.
     probs = softmax(rng.normal(0, 2, (n, 3)))
-    point, reached = choose_point(probs, z, AlarmBudget())
-    assert reached["break_per_100km"] <= 5.0 and reached["crack_per_1000_features"] <= 25.0
+    budget = AlarmBudget()
+    point, reached = choose_point(probs, z, budget)
+    assert reached["break_per_100km"] <= budget.break_per_100km
+    assert reached["crack_per_1000_features"] <= budget.crack_per_1000_features
     assert 0 < point.break_min <= 1 and 0 < point.crack_min <= 1

@@ -141,8 +141,8 @@ def test_event_features_v2_of_a_known_span() -> None:
     a[30, 3], u[30, 3] = 1.0, 6.0
     a[40:60, 3] = 0.5
     u[5, 3] = 2.0  # coarse activity before the first impact
-    f = event_features(u, a, 4.0, FS, CandidateConfig())
-    assert f.size == CandidateConfig().n_features(4) == 25
+    f = event_features(u, a, 4.0, FS, CandidateConfig(features=2))
+    assert f.size == CandidateConfig(features=2).n_features(4) == 25
     assert f[0] == np.log1p(10.0) and f[3] == np.log1p(6.0)
     assert f[4] == np.log10(2.0 + 1e-6) and f[7] == np.log10(1.0 + 1e-6)
     e = (a**2).sum(axis=0)
@@ -155,6 +155,15 @@ def test_event_features_v2_of_a_known_span() -> None:
     assert f[-4] == 2  # two separate impacts
     assert math.isclose(f[-2], (60 - 20) / FS)  # from the first impact to the other
     assert math.isclose(f[-1], math.log1p(4.0 / 17))  # mean u^2 of scale 4 over 0..16
+    # Set 3 is set 2 and the energy map: each scale's share of its energy per window around
+    # the finest scale's impact at 20 (windows clipped to the span).
+    f3 = event_features(u, a, 4.0, FS, CandidateConfig(features=3))
+    np.testing.assert_array_equal(f3[:25], f)
+    from railfbg.detect.candidates import ENERGY_WINDOWS
+
+    for w, (lo, hi) in enumerate(ENERGY_WINDOWS):
+        seg = (a[max(20 + lo, 0) : max(20 + hi, 0)] ** 2).sum(axis=0)
+        np.testing.assert_allclose(f3[25 + 4 * w : 25 + 4 * (w + 1)], seg / e)
 
 
 def _event_detector() -> Detector:

@@ -18,6 +18,7 @@ from railfbg.detect.config import FeatureConfig, ThresholdBands
 from railfbg.detect.corpus import Pass, passes, read_passes
 from railfbg.detect.detector import Detector
 from railfbg.detect.events import Event
+from railfbg.detect.rbf import ModelFileError
 from railfbg.detect.thresholds import calibrate
 from railfbg.sim.sweep import Sweep, run_sweep
 
@@ -228,3 +229,57 @@ def test_training_is_reproducible_from_the_seed(corpus: Path) -> None:
     for name, arr in a.network.arrays().items():  # type: ignore[attr-defined]
         np.testing.assert_array_equal(arr, b.network.arrays()[name])  # type: ignore[attr-defined]
     assert a.meta["corpus_sha256"] == b.meta["corpus_sha256"]
+
+
+def test_table_rows_called_a_defect_are_the_detectors_events(corpus: Path) -> None:
+    """Classifying a candidate table's rows gives exactly the events Detector.detect gives on
+    the same noisy signal: positions, kinds and scores (what held-out evaluation relies on)."""
+    from railfbg.detect import heldout, table
+    from railfbg.detect.classes import CLASSES
+    from railfbg.detect.dataset import SensorNoise
+    from railfbg.detect.training import TrainConfig, train_table
+
+    ps = list(read_passes(corpus))
+    variants = [table.Variant(30.0), table.Variant(10.0, SensorNoise(1.1, "pink", 2.0, 8.0))]
+    cfg = TrainConfig(n_hidden=9, members=2, member_rows=400, calibration_share=0.0)
+    tab = table.build(ps, cfg.features, variants, seed=4, workers=2)
+    assert tab.x.shape == (tab.label.size, cfg.features.n_features)
+    assert {r["variant"] for r in tab.runs} == {0, 1} and len(tab.runs) == 2 * len(ps)
+    det = train_table(tab, cfg)
+    kind, score = det.decision.classify(det.network.predict(tab.x))
+    compared = 0
+    for r, run in enumerate(tab.runs):
+        p = ps[run["pass"]]
+        rng = table.variant_rng(4, run["pass"], run["variant"])
+        _, noisy = table.run_candidates(p, cfg.features, variants[run["variant"]], rng)
+        events = [e for e in det.detect(noisy, p.fs, position=p.x) if e.kind != "none"]
+        rows = np.flatnonzero((tab.run == r) & (kind > 0))
+        assert [e.kind for e in events] == [CLASSES[k] for k in kind[rows]]
+        np.testing.assert_allclose([e.position_m for e in events], tab.position[rows], atol=1e-9)
+        np.testing.assert_allclose([e.score for e in events], score[rows], rtol=1e-12)
+        compared += len(events)
+    assert compared > 0
+    # The table judges like the streamed evaluation on these runs.
+    outs = heldout.outcomes(det, tab)
+    assert len(outs) == len(tab.runs) and {o.variant for o in outs} == {"white", "sensor"}
+
+
+def test_a_committee_round_trips_and_votes(tmp_path: Path) -> None:
+    from railfbg.detect.rbf import Committee
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(600, 4))
+    y = np.eye(3)[(x[:, 0] > 0).astype(int) + (x[:, 1] > 1).astype(int)]
+    c = Committee.fit(x, y, members=3, seed=2, n_hidden=12, balance=True)
+    np.testing.assert_allclose(c.predict(x), np.mean([m.predict(x) for m in c.members], axis=0))
+    det = Detector(c, FeatureConfig(kind="paper", levels=3))
+    det.save(tmp_path / "c.npz")
+    back = Detector.load(tmp_path / "c.npz")
+    assert isinstance(back.network, Committee) and len(back.network.members) == 3
+    np.testing.assert_array_equal(back.network.predict(x), c.predict(x))
+    # A member missing from the file is named.
+    z = dict(np.load(tmp_path / "c.npz", allow_pickle=False))
+    del z["m2/centres"]
+    np.savez(tmp_path / "bad.npz", **z)
+    with pytest.raises(ModelFileError, match="member 2"):
+        Detector.load(tmp_path / "bad.npz")

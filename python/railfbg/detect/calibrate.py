@@ -35,13 +35,14 @@ ZONES = ("plain", "feature", "defect")
 @dataclass(frozen=True)
 class AlarmBudget:
     """False alarms allowed per class: per 1000 track features passed and per 100 km of plain
-    track, on one axle box without a track map. The defaults share issue 14's goals (50 per
-    1000 features, 10 per 100 km) equally between breaks and cracks."""
+    track, on one axle box without a track map. The defaults split issue 14's goals (50 per
+    1000 features, 10 per 100 km) 70/30 between breaks and cracks: a missed break can derail
+    a train, a missed crack is found on the next run."""
 
-    break_per_1000_features: float = 25.0
-    break_per_100km: float = 5.0
-    crack_per_1000_features: float = 25.0
-    crack_per_100km: float = 5.0
+    break_per_1000_features: float = 35.0
+    break_per_100km: float = 7.0
+    crack_per_1000_features: float = 15.0
+    crack_per_100km: float = 3.0
 
 
 def fit_calibration(y: npt.ArrayLike, labels: npt.ArrayLike, l2: float = 1e-3) -> Calibration:

@@ -59,9 +59,10 @@ class CandidateConfig:
     early: int = 20
     tau: float | None = None
     noise: NoiseConfig = field(default_factory=NoiseConfig)
-    features: int = 2
-    """Feature set: 2 (the physics- and scale-aware set, module doc) or 1 (the first design's,
-    for models trained before it)."""
+    features: int = 3
+    """Feature set: 3 (set 2 and the event's time-scale energy map: the shipped one), 2 (the
+    physics- and scale-aware set, :func:`_features_v2`) or 1 (the first design's, for models
+    trained before them)."""
 
     def __post_init__(self) -> None:
         if self.features not in (1, 2, 3):

@@ -30,6 +30,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     h.add_argument("--tables", type=Path, default=Path("out/tables"), help="table cache dir")
     h.add_argument("--snr", type=str, default="100,30,10,6,3", help="white-noise SNRs")
     h.add_argument("--hidden", type=int, default=300, help="Gaussian units (default 300)")
+    h.add_argument("--members", type=int, default=5, help="networks per committee (default 5)")
+    h.add_argument("--p-nearest", type=int, default=20, help="width rule (default 20)")
     h.add_argument("--seed", type=int, default=0)
     h.add_argument("-j", "--workers", type=int, default=None, help="processes (default: cores)")
     h.set_defaults(handler=_evaluate_heldout)
@@ -90,6 +92,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     tr.add_argument("--thresholds", type=Path, default=None, help="bands JSON (paper features)")
     tr.add_argument("--hidden", type=int, default=100, help="Gaussian units (default 100)")
+    tr.add_argument("--members", type=int, default=1, help="bagged networks that vote (default 1)")
+    tr.add_argument(
+        "--p-nearest", type=int, default=2, help="centres in each width's rms (default 2)"
+    )
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument(
         "--calibration-share",
@@ -218,6 +224,8 @@ def _train(args: argparse.Namespace) -> int:
         cfg = TrainConfig(
             features=fc,
             n_hidden=args.hidden,
+            members=args.members,
+            p_nearest=args.p_nearest,
             seed=args.seed,
             calibration_share=args.calibration_share,
         )
@@ -323,12 +331,17 @@ def _evaluate_heldout(args: argparse.Namespace) -> int:
             model = Detector.load(args.model)
         except (FileNotFoundError, ModelFileError) as exc:
             raise CommandError(str(exc)) from None
-    cfg = TrainConfig(n_hidden=args.hidden, seed=args.seed)
-    if model is not None:
+    cfg = TrainConfig(
+        n_hidden=args.hidden, members=args.members, p_nearest=args.p_nearest, seed=args.seed
+    )
+    if model is not None:  # the folds are trained as the model was
+        c = model.meta.get("config", {})
         cfg = TrainConfig(
             features=model.features,
-            n_hidden=int(model.meta.get("config", {}).get("n_hidden", args.hidden)),
-            seed=int(model.meta.get("config", {}).get("seed", args.seed)),
+            n_hidden=int(c.get("n_hidden", args.hidden)),
+            members=int(c.get("members", args.members)),
+            p_nearest=int(c.get("p_nearest", args.p_nearest)),
+            seed=int(c.get("seed", args.seed)),
         )
     snrs = _floats(args.snr, "--snr")
     rng = np.random.default_rng([cfg.seed, 5])

@@ -27,7 +27,7 @@ from railfbg.detect.backend import DetectorBackend
 from railfbg.detect.classes import Calibration, Decision, OperatingPoint
 from railfbg.detect.config import FeatureConfig, Network
 from railfbg.detect.events import Event, EventRule
-from railfbg.detect.rbf import ModelFileError, RBFNetwork, load_npz
+from railfbg.detect.rbf import Committee, ModelFileError, RBFNetwork, load_npz, network_from_arrays
 from railfbg.dsp import Decimator, WaveletCascade
 
 FORMAT = "railfbg.detector"
@@ -79,11 +79,11 @@ class Detector:
             early_decision = _decision(meta.get("early_decision"))
         except (KeyError, TypeError, ValueError) as exc:
             raise ModelFileError(f"{p}: bad feature, event or decision settings ({exc})") from None
-        network = RBFNetwork.from_arrays(arrays, meta.get("network", {}), str(p))
+        network = network_from_arrays(arrays, meta.get("network", {}), str(p))
         early = None
         if "early_network" in meta:
             sub = {k[len("early/") :]: v for k, v in arrays.items() if k.startswith("early/")}
-            early = RBFNetwork.from_arrays(sub, meta["early_network"], f"{p} (early network)")
+            early = network_from_arrays(sub, meta["early_network"], f"{p} (early network)")
         try:
             return cls(
                 network, features, rule, meta.get("training", {}), early, decision, early_decision
@@ -93,7 +93,7 @@ class Detector:
 
     def save(self, path: str | Path) -> None:
         """Write the detector as one .npz (arrays + JSON metadata)."""
-        if not isinstance(self.network, RBFNetwork):
+        if not isinstance(self.network, (RBFNetwork, Committee)):
             raise TypeError(f"only RBF detectors are saved, not {type(self.network).__name__}")
         meta: dict[str, Any] = {
             "format": FORMAT,
@@ -107,7 +107,7 @@ class Detector:
         }
         arrays: dict[str, Any] = dict(self.network.arrays())
         if self.early_network is not None:
-            if not isinstance(self.early_network, RBFNetwork):
+            if not isinstance(self.early_network, (RBFNetwork, Committee)):
                 raise TypeError("only an RBF early network is saved")
             meta["early_network"] = self.early_network.meta
             arrays.update({f"early/{k}": v for k, v in self.early_network.arrays().items()})

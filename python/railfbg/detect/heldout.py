@@ -46,16 +46,10 @@ class Fold:
 
 FOLDS: tuple[Fold, ...] = (
     Fold("rail 136RE", lambda t: t.get("rail") == "136RE", "the heaviest rail, never trained on"),
-    Fold("rail 90ARA", lambda t: t.get("rail") == "90ARA", "the lightest rail"),
     Fold(
         "stiff supports",
         lambda t: float(t.get("stiffness", 1.0)) >= 1.5,
         "pad and ballast x1.5-2.5 (geometric mean); trained on x0.4-1.5",
-    ),
-    Fold(
-        "soft supports",
-        lambda t: float(t.get("stiffness", 1.0)) <= 0.65,
-        "pad and ballast x0.4-0.65; trained on x0.65-2.5",
     ),
     Fold("empty cars", lambda t: float(t.get("load", 1.0)) < 0.2, "load under 20 %"),
     Fold("primary bogie", lambda t: t.get("bogie") == "primary", "a primary-suspended bogie"),

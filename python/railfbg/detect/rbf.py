@@ -103,6 +103,7 @@ class RBFNetwork:
         seed: int = 0,
         centres: npt.ArrayLike | None = None,
         balance: bool = False,
+        metric: str = "standard",
     ) -> RBFNetwork:
         """Train on inputs float64[n, d] and targets float64[n] (one output) or
         float64[n, outputs] (e.g. one column per class, one-hot).
@@ -116,6 +117,12 @@ class RBFNetwork:
         it each class gets an equal share of the centres (k-means within the class) and an
         equal total weight in the least squares; without it a rare class is drowned by the
         common one (the defect rows are a few percent of running).
+
+        ``metric``: "standard" (distances in standardised inputs) or "fisher": each standardised
+        input is also weighted by the square root of its Fisher ratio (between-class over
+        within-class variance, over the mean ratio; at least FISHER_FLOOR), so that inputs that
+        separate the classes dominate the distances and the Gaussians are not spent on inputs
+        that do not. The weights fold into ``std``: files and prediction are unchanged.
         """
         xa = np.asarray(x, dtype=np.float64)
         ya = np.asarray(y, dtype=np.float64)
@@ -134,6 +141,12 @@ class RBFNetwork:
         # A class is a distinct target (value or row).
         label_of = np.unique(ya.reshape(ya.shape[0], -1), axis=0, return_inverse=True)[1]
         label_of = label_of.reshape(-1)
+        if metric not in ("standard", "fisher"):
+            raise ValueError(f"metric must be 'standard' or 'fisher', not {metric!r}")
+        if metric == "fisher":
+            w = fisher_weights(z, label_of)
+            z = z * w
+            std = std / w
         classes = np.unique(label_of) if balance else np.zeros(1, dtype=np.int64)
         row_w = np.ones(ya.shape[0])
         if centres is None:
@@ -256,6 +269,99 @@ def nearest_widths(centres: FloatArray, p: int) -> FloatArray:
     floor = 1e-3 * (float(positive.min()) if positive.size else 1.0)
     widths: FloatArray = np.maximum(w, floor)
     return widths
+
+
+@dataclass
+class Committee:
+    """Several RBF networks that vote: the mean of their outputs. Each member is fitted on a
+    bootstrap resample of the training rows (bagging), which steadies the decision surface of
+    Gaussians placed by k-means far better than one larger network does."""
+
+    members: list[RBFNetwork]
+
+    @property
+    def n_inputs(self) -> int:
+        return self.members[0].n_inputs
+
+    @property
+    def meta(self) -> dict[str, Any]:
+        return {"committee": len(self.members), "members": [m.meta for m in self.members]}
+
+    def predict(self, x: npt.ArrayLike) -> FloatArray:
+        out: FloatArray = np.mean([m.predict(x) for m in self.members], axis=0)
+        return out
+
+    def arrays(self) -> dict[str, FloatArray]:
+        return {
+            f"m{k}/{name}": a for k, m in enumerate(self.members) for name, a in m.arrays().items()
+        }
+
+    @classmethod
+    def fit(
+        cls,
+        x: npt.ArrayLike,
+        y: npt.ArrayLike,
+        *,
+        members: int,
+        seed: int = 0,
+        rows: int | None = None,
+        **kw: Any,
+    ) -> Committee:
+        """``members`` networks (``RBFNetwork.fit`` with ``kw``), each on a bootstrap
+        resample of ``rows`` rows (default: as many as given) drawn from ``seed``."""
+        xa = np.asarray(x, dtype=np.float64)
+        ya = np.asarray(y, dtype=np.float64)
+        rng = np.random.default_rng([seed, 13])
+        n = xa.shape[0] if rows is None else min(rows, xa.shape[0])
+        nets = []
+        for k in range(members):
+            idx = np.sort(rng.choice(xa.shape[0], n, replace=True))
+            nets.append(RBFNetwork.fit(xa[idx], ya[idx], seed=seed + k, **kw))
+        return cls(nets)
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, Any], meta: dict[str, Any], source: str) -> Committee:
+        n = meta.get("committee")
+        metas = meta.get("members")
+        if not isinstance(n, int) or n < 1 or not isinstance(metas, list) or len(metas) != n:
+            raise ModelFileError(f"{source}: bad committee metadata")
+        members = []
+        for k in range(n):
+            sub = {a[len(f"m{k}/") :]: v for a, v in arrays.items() if a.startswith(f"m{k}/")}
+            members.append(RBFNetwork.from_arrays(sub, metas[k], f"{source} (member {k})"))
+        if len({m.n_inputs for m in members}) != 1:
+            raise ModelFileError(f"{source}: committee members take different inputs")
+        return cls(members)
+
+
+def network_from_arrays(
+    arrays: dict[str, Any], meta: dict[str, Any], source: str
+) -> RBFNetwork | Committee:
+    """An RBF network or a committee of them, as its metadata says."""
+    if "committee" in meta:
+        return Committee.from_arrays(arrays, meta, source)
+    return RBFNetwork.from_arrays(arrays, meta, source)
+
+
+FISHER_FLOOR = 0.05
+"""The least weight an input keeps under the Fisher metric (none is dropped outright)."""
+
+
+def fisher_weights(z: FloatArray, labels: npt.ArrayLike) -> FloatArray:
+    """Per-input weights sqrt(F_d / mean F), F_d = the variance of the class means over the
+    mean within-class variance of standardised inputs ``z`` (classes weighted alike), floored
+    at :data:`FISHER_FLOOR`."""
+    lab = np.asarray(labels)
+    classes = np.unique(lab)
+    if classes.size < 2:
+        return np.ones(z.shape[1])
+    means = np.array([z[lab == c].mean(axis=0) for c in classes])
+    within = np.mean([z[lab == c].var(axis=0) for c in classes], axis=0)
+    f = means.var(axis=0) / (within + 1e-12)
+    if not np.any(f > 0):
+        return np.ones(z.shape[1])
+    out: FloatArray = np.maximum(np.sqrt(f / f.mean()), FISHER_FLOOR)
+    return out
 
 
 def load_npz(

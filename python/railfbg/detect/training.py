@@ -40,7 +40,7 @@ from railfbg.detect.dataset import PAPER_SNRS, add_noise, targets
 from railfbg.detect.detector import Detector
 from railfbg.detect.events import EventRule
 from railfbg.detect.features import ScaleStream
-from railfbg.detect.rbf import RBFNetwork
+from railfbg.detect.rbf import Committee, RBFNetwork
 from railfbg.detect.table import Table, Variant, build, training_variants, white
 
 FloatArray = npt.NDArray[np.float64]
@@ -64,6 +64,12 @@ class TrainConfig:
     ridge: float = 1e-6
     seed: int = 0
     balance: bool = True
+    metric: str = "standard"
+    """The RBF networks' input metric (railfbg.detect.rbf.RBFNetwork.fit)."""
+    members: int = 1
+    """Networks per committee (bagged RBFs that vote; 1: a single network)."""
+    member_rows: int = 40_000
+    """Rows each committee member is fitted on (a bootstrap resample)."""
     response_s: float = 0.05
     lead_s: float = 0.01
     context_s: float = 0.25
@@ -249,16 +255,17 @@ def train(
     return Detector(net, cfg.features, cfg.rule, manifest)
 
 
-def _fit(x: FloatArray, y: FloatArray, cfg: TrainConfig) -> RBFNetwork:
-    return RBFNetwork.fit(
-        x,
-        y,
-        n_hidden=cfg.n_hidden,
-        p_nearest=cfg.p_nearest,
-        ridge=cfg.ridge,
-        seed=cfg.seed,
-        balance=cfg.balance,
-    )
+def _fit(x: FloatArray, y: FloatArray, cfg: TrainConfig) -> RBFNetwork | Committee:
+    kw: dict[str, Any] = {
+        "n_hidden": cfg.n_hidden,
+        "p_nearest": cfg.p_nearest,
+        "ridge": cfg.ridge,
+        "balance": cfg.balance,
+        "metric": cfg.metric,
+    }
+    if cfg.members > 1:
+        return Committee.fit(x, y, members=cfg.members, seed=cfg.seed, rows=cfg.member_rows, **kw)
+    return RBFNetwork.fit(x, y, seed=cfg.seed, **kw)
 
 
 def _config_meta(cfg: TrainConfig) -> dict[str, Any]:
