@@ -388,7 +388,17 @@ def _evaluate_heldout(args: argparse.Namespace) -> int:
         "defect; breaks count from 10 mm (the goals'), cracks and squats of every size.",
     ]
     fold_notes = {f.name: f.what for f in heldout.FOLDS if f.name in folds}
-    md = heldout_report.write(inside, folds, model.meta, args.output, notes, fold_notes)
+    md = heldout_report.write(
+        inside,
+        folds,
+        model.meta,
+        args.output,
+        notes,
+        fold_notes,
+        train=train,
+        model=model,
+        test=test,
+    )
     pooled = [o for outs, _, _ in folds.values() for o in outs]
     for goal, reached, met in heldout_report.goal_rows(pooled):
         print(f"  {goal}: {reached} ({'met' if met else 'NOT met'})")

@@ -6,6 +6,7 @@ the physics region too was never trained on (one fold each, pooled over the fold
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from collections.abc import Mapping, Sequence
@@ -13,8 +14,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
+from railfbg.detect.calibrate import zones
+from railfbg.detect.detector import Detector
 from railfbg.detect.evaluate import Outcome, Summary, summarise
+from railfbg.detect.table import Table
 
 MIN_GAP_M = 0.010
 """The goals' breaks: gaps of 10 mm or more."""
@@ -108,6 +113,9 @@ def write(
     out_dir: str | Path,
     notes: Sequence[str] = (),
     fold_notes: Mapping[str, str] | None = None,
+    train: Table | None = None,
+    model: Detector | None = None,
+    test: Table | None = None,
 ) -> Path:
     """Write ``report.md`` and its plots into ``out_dir``: ``inside`` are the shipped model's
     outcomes on the whole test corpus, ``folds`` each fold's (outcomes, calibration scores,
@@ -219,7 +227,19 @@ def write(
                 f"{r['crack_per_100km']}/100 km ({r['feature_passes']} feature passes, "
                 f"{r['plain_km']} km) |"
             )
+    if model is not None and test is not None:
+        lines += [
+            "",
+            "## Other operating points (in distribution, white noise, cracks not called)",
+            "",
+            "The break threshold is one number in the model file; this is what other values "
+            "give on the same test passes: the price of recall in alarms.",
+            "",
+            *tradeoff(model, test),
+        ]
     _plots(inside, folds, out)
+    if train is not None:
+        lines += ["", *feature_section(train, out)]
     lines += [
         "",
         "## Plots",
@@ -232,6 +252,135 @@ def write(
     md = out / "report.md"
     md.write_text("\n".join(lines) + "\n")
     return md
+
+
+def feature_names(levels: int, features: int) -> list[str]:
+    """Names of feature set 2/3's inputs (railfbg.detect.candidates._features_v2)."""
+    from railfbg.detect.candidates import ENERGY_WINDOWS
+
+    names = []
+    for what in ("peak/level", "peak g", "energy share", "ring-down", "lag"):
+        names += [f"{what} d{j}" for j in range(1, levels + 1)]
+    names += ["length", "impacts", "coarse symmetry", "impact interval", "coarse before"]
+    if features == 3:
+        for lo, hi in ENERGY_WINDOWS:
+            names += [f"map {lo}..{hi} d{j}" for j in range(1, levels + 1)]
+    return names
+
+
+def _groups(table: Table) -> dict[str, npt.NDArray[np.bool_]]:
+    """Candidate masks: plain track, joints, frogs and switches, wheel flats, cracks, breaks."""
+    z = zones(table)
+    kind_of_row = np.array([""] * table.run.size, dtype=object)
+    order = np.argsort(table.run, kind="stable")
+    bounds = np.searchsorted(table.run[order], np.arange(len(table.runs) + 1))
+    for r, run in enumerate(table.runs):
+        rows = order[bounds[r] : bounds[r + 1]]
+        for item in run["items"]:
+            near = (table.position[rows] >= item["start"] - 3) & (
+                table.position[rows] <= item["end"] + 3
+            )
+            kind_of_row[rows[near]] = item["kind"]
+    joint = np.isin(kind_of_row, ["bolted_joint", "battered_joint", "dipped_joint"])
+    return {
+        "plain track": z.zone == 0,
+        "joints": (z.zone == 1) & joint,
+        "frogs, switches": (z.zone == 1) & np.isin(kind_of_row, ["frog", "switch"]),
+        "wheel flats": (z.zone == 1) & (kind_of_row == "wheel_flat"),
+        "cracks, squats": table.label == 1,
+        "breaks": table.label == 2,
+    }
+
+
+def feature_section(table: Table, out: Path, top: int = 8) -> list[str]:
+    """Which feature separates what, measured on a candidate table (the Fisher ratio of two
+    groups: the squared difference of their means over the mean of their variances), and
+    ``features.png`` with the distributions of the strongest ones."""
+    fc = table.meta.get("features", {}).get("candidates", {})
+    levels = int(table.meta.get("features", {}).get("levels", 4))
+    names = feature_names(levels, int(fc.get("features", 3)))
+    if len(names) != table.x.shape[1]:
+        return []
+    g = _groups(table)
+    pairs = [
+        ("breaks", "joints"),
+        ("breaks", "frogs, switches"),
+        ("breaks", "wheel flats"),
+        ("breaks", "plain track"),
+        ("cracks, squats", "plain track"),
+        ("cracks, squats", "joints"),
+    ]
+    lines = [
+        "## Which feature separates what",
+        "",
+        "Fisher ratio (squared difference of the two groups' means over the mean of their "
+        "variances) of each input on the training table's candidates; the strongest three per "
+        "pair. Peak/level is in units of the scale's running level, peak g absolute, the shares "
+        "and the map free of the gain.",
+        "",
+        "| pair | strongest inputs (Fisher ratio) |",
+        "| --- | --- |",
+    ]
+    best: list[int] = []
+    for a, b in pairs:
+        xa, xb = table.x[g[a]], table.x[g[b]]
+        if xa.shape[0] < 2 or xb.shape[0] < 2:
+            continue
+        f = (xa.mean(0) - xb.mean(0)) ** 2 / (0.5 * (xa.var(0) + xb.var(0)) + 1e-12)
+        order = np.argsort(-f)[:3]
+        best += [int(i) for i in order]
+        lines.append(
+            f"| {a} / {b} | " + ", ".join(f"{names[i]} ({f[i]:.2f})" for i in order) + " |"
+        )
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    show = list(dict.fromkeys(best))[:top]
+    fig, axes = plt.subplots(2, (len(show) + 1) // 2, figsize=(3.2 * ((len(show) + 1) // 2), 6))
+    for ax, i in zip(np.ravel(axes), show, strict=False):
+        lo, hi = np.percentile(table.x[:, i], [1, 99])
+        bins = np.linspace(lo, hi + 1e-9, 40)
+        for name, m in g.items():
+            if m.sum() > 10:
+                ax.hist(table.x[m, i], bins=bins, density=True, histtype="step", label=name)
+        ax.set_title(names[i], fontsize=9)
+    np.ravel(axes)[0].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(out / "features.png", dpi=100)
+    plt.close(fig)
+    return [*lines, "", "![distributions of the strongest inputs per group](features.png)", ""]
+
+
+def tradeoff(
+    det: Detector,
+    test: Table,
+    thresholds: Sequence[float] = (0.9, 0.7, 0.5, 0.4, 0.3, 0.2, 0.1, 0.05, 0.02),
+) -> list[str]:
+    """What other break operating points would give on ``test`` (white noise): break recall
+    against alarms, the break threshold swept with cracks off (table rows)."""
+    from railfbg.detect import heldout
+    from railfbg.detect.classes import Decision, OperatingPoint
+
+    if det.decision.calibration is None:
+        return []
+    rows = [
+        "| p(break) threshold | breaks >= 10 mm called break | alarms / 1000 features "
+        "| stray alarms / 100 km |",
+        "| --- | --- | --- | --- |",
+    ]
+    for t in thresholds:
+        d = dataclasses.replace(
+            det, decision=Decision(det.decision.calibration, OperatingPoint(t, 1.0))
+        )
+        outs = white(heldout.outcomes(d, test))
+        s = summarise(outs)
+        rows.append(
+            f"| {t:g} | {_pct(break_recall(outs))} | {_num(s.feature_alarms_per_1000, '.0f')} "
+            f"| {_num(s.plain_alarms_per_100km)} |"
+        )
+    return rows
 
 
 def _break_grid(outs: Sequence[Outcome]) -> list[str]:
