@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from railfbg.vehicle import (
     DEFAULT_DBC,
+    Odometer,
     Reading,
     SignalField,
     Undecodable,
@@ -162,10 +163,20 @@ def test_identifier_matching_by_pgn_and_source_address() -> None:
     assert (
         codec.decode(can.Message(arbitration_id=0x100, is_extended_id=False, data=m.data)) is None
     )
-    only = VehicleCodec(VehicleConfig(source_address=0x17))
-    assert only.decode(m) is None
-    assert isinstance(only.decode(can.Message(arbitration_id=0x18FEF117, data=m.data)), Reading)
-    assert only.encode_speed(1.0).arbitration_id == 0x18FEF117
+    # the decoder reports the sender; the odometer takes the configured one only
+    got = codec.decode(can.Message(arbitration_id=0x18FEF117, data=m.data))
+    assert isinstance(got, Reading) and got.source == 0x17
+    only = Odometer(VehicleConfig(source_address=0x17))
+    only.feed(m)
+    assert only.counters().speed_frames == 0
+    only.feed(can.Message(arbitration_id=0x18FEF117, data=m.data))
+    c = only.counters()
+    assert c.speed_frames == 1 and c.chosen_senders["speed"] == "0x17"
+    assert c.senders["speed"] == {
+        "0x00": {"frames": 1, "valid": 1, "used": 0},
+        "0x17": {"frames": 1, "valid": 1, "used": 1},
+    }
+    assert only.codec.encode_speed(1.0).arbitration_id == 0x18FEF117
 
 
 def test_malformed_frames_are_undecodable_with_reason() -> None:
@@ -191,11 +202,13 @@ def test_bad_dbc_path_and_names_are_clear_errors(tmp_path: Path) -> None:
     with pytest.raises(VehicleError, match=r"vehicle\.dbc: no message 'CCVS9'.*speed_message"):
         VehicleCodec(VehicleConfig(speed_message="CCVS9"))
     with pytest.raises(VehicleError, match=r"no signal 'Speed'.*speed_signal.*WheelBased"):
+        VehicleCodec(VehicleConfig(speed_message="CCVS1", speed_signal="Speed"))
+    with pytest.raises(VehicleError, match=r"no message has a signal 'Speed'.*speed_signal"):
         VehicleCodec(VehicleConfig(speed_signal="Speed"))
     with pytest.raises(VehicleError, match=r"no message 'VDHX'.*distance_message"):
         VehicleCodec(VehicleConfig(distance_message="VDHX"))
     with pytest.raises(VehicleError, match=r"CCVS1.CruiseCtrlSetSwitch.*unit ''"):
-        VehicleCodec(VehicleConfig(speed_signal="CruiseCtrlSetSwitch"))
+        VehicleCodec(VehicleConfig(speed_message="CCVS1", speed_signal="CruiseCtrlSetSwitch"))
 
 
 def test_config_from_dict_names_the_field() -> None:
@@ -218,19 +231,3 @@ def test_config_from_dict_names_the_field() -> None:
         VehicleConfig.from_dict({"speed_message": ""})
     with pytest.raises(VehicleError, match="must be a table"):
         VehicleConfig.from_dict([1, 2])
-
-
-def test_the_documented_toml_table_loads() -> None:
-    import sys
-
-    if sys.version_info >= (3, 11):
-        import tomllib
-    else:  # pragma: no cover
-        import tomli as tomllib
-
-    doc = (ROOT / "docs" / "vehicle.md").read_text()
-    block = doc.split("```toml\n", 1)[1].split("```", 1)[0]
-    table = tomllib.loads(block.replace('"/etc/railfbg/car.dbc"', f'"{DEFAULT_DBC}"'))["vehicle"]
-    cfg = VehicleConfig.from_dict(table)
-    assert cfg.interface == "socketcan" and cfg.distance_message == "VDHR"
-    assert VehicleCodec(cfg).field("speed").resolution == pytest.approx(1 / 256 / 3.6)

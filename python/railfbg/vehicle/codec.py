@@ -7,25 +7,32 @@ check both give the same raw values for random payloads, both byte orders, signe
 Multiplexed and float signals go through cantools.
 
 J1939 messages (VFrameFormat J1939PG in the DBC) are matched by their parameter group number:
-the priority bits and the source address of the identifier are not part of the match (the source
-address can be required with ``source_address``), and their parameters' reserved / error /
+the priority bits and the source address of the identifier are not part of the match (each
+reading carries its sender's ``source``; the odometer picks one sender per parameter), and their parameters' reserved / error /
 not-available codes are recognised (J1939-71 5.1.4: for a parameter of n bytes the top byte
 0xFB..0xFD is reserved, 0xFE error, 0xFF not available; 2-bit states: 2 error, 3 not available).
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
-import cantools
-from cantools.database.can import Message as DbcMessage
 
-from railfbg.vehicle.config import VehicleConfig, VehicleError
+from railfbg.vehicle.config import AUTO, VehicleConfig, VehicleError
+from railfbg.vehicle.dbc import PARAMETERS, find_parameter, load_dbc, pgn_of, spn_of
+
+if TYPE_CHECKING:
+    from cantools.database.can import Message as DbcMessage
+else:
+    DbcMessage = Any
+
+log = logging.getLogger("railfbg.vehicle")
 
 SPEED, DISTANCE, MOTION = "speed", "distance", "motion"
 
@@ -43,7 +50,8 @@ class Reading:
     ``kind`` is "speed", "distance" or "motion"; ``t`` its timestamp (s). ``value`` is the speed
     (m/s) or distance (m), None for motion frames and whenever ``problem`` is set. ``problem`` is
     a J1939 code ("not available", "error", "reserved") or None. ``moving`` and ``reverse`` come
-    from the motion message (None when not sent or not available). Read-only by convention
+    from the motion message (None when not sent or not available). ``source`` is the J1939 source
+    address of the sender (None for a non-J1939 message). Read-only by convention
     (not frozen: one is made per frame, and a frozen dataclass is three times slower to make).
     """
 
@@ -54,6 +62,7 @@ class Reading:
     problem: str | None = None
     moving: bool | None = None
     reverse: bool | None = None
+    source: int | None = None
 
 
 @dataclass(frozen=True)
@@ -206,12 +215,7 @@ class _Reader:
         self.simple = self.values[0][1] if len(self.values) == 1 and not self.moving else None
 
 
-def _pgn(arbitration_id: int) -> int:
-    """The J1939 parameter group number of a 29-bit identifier (PDU1: destination masked)."""
-    pgn = (arbitration_id >> 8) & 0x3FFFF
-    if (pgn >> 8) & 0xFF < 240:
-        pgn &= 0x3FF00
-    return pgn
+_pgn = pgn_of
 
 
 class VehicleCodec:
@@ -224,11 +228,12 @@ class VehicleCodec:
     def __init__(self, config: VehicleConfig | None = None) -> None:
         self.config = config if config is not None else VehicleConfig()
         path = self.config.dbc_path
-        try:
-            st = path.stat()
-        except OSError:
-            raise VehicleError(f"{path}: no such DBC file (vehicle.dbc)") from None
-        self.db = _load_dbc(str(path), st.st_mtime_ns, st.st_size)
+        loaded = load_dbc(path)
+        self.db = loaded.db
+        #: What loading and resolving the DBC corrected or skipped, one line each (also logged).
+        self.warnings: list[str] = list(loaded.warnings)
+        #: kind -> "MESSAGE.SIGNAL (how it was found)", for can-info and run --check.
+        self.found: dict[str, str] = {}
         cfg = self.config
         self._by_kind: dict[str, SignalField] = {}
         self._kind_msg: dict[str, DbcMessage] = {}
@@ -237,28 +242,25 @@ class VehicleCodec:
         self._pgn: dict[int, _Reader] = {}
         self._ext: dict[int, _Reader] = {}
         self._std: dict[int, _Reader] = {}
-        speed_msg = self._message(cfg.speed_message, "vehicle.speed_message")
-        self._add(
-            SPEED, speed_msg, self._field(speed_msg, cfg.speed_signal, "vehicle.speed_signal")
-        )
+        speed = self._resolve(SPEED, cfg.speed_message, cfg.speed_signal, [cfg.speed_spn])
+        if speed is None:  # pragma: no cover - _resolve raises for the speed
+            raise VehicleError(f"{path}: no speed signal")
+        msg, name, spn = speed
+        self._add(SPEED, msg, self._field(msg, name, "vehicle.speed_signal", spn))
         if cfg.distance_message is not None:
-            msg = self._message(cfg.distance_message, "vehicle.distance_message")
-            field = self._field(msg, cfg.distance_signal, "vehicle.distance_signal")
-            self._add(DISTANCE, msg, field)
+            dist = self._resolve(
+                DISTANCE, cfg.distance_message, cfg.distance_signal, list(cfg.distance_spns)
+            )
+            if dist is not None:
+                msg, name, spn = dist
+                self._add(DISTANCE, msg, self._field(msg, name, "vehicle.distance_signal", spn))
         if cfg.motion_message is not None:
-            msg = self._message(cfg.motion_message, "vehicle.motion_message")
-            moving = reverse = None
-            if cfg.motion_signal is not None:
-                moving = SignalField(msg, cfg.motion_signal, "vehicle.motion_signal")
-            if cfg.direction_signal is not None:
-                reverse = SignalField(msg, cfg.direction_signal, "vehicle.direction_signal")
-            if moving is not None or reverse is not None:
-                self._motion = (moving, reverse)
-                self._add(MOTION, msg, None)
+            self._resolve_motion()
         for table in (self._pgn, self._ext, self._std):
             for reader in table.values():
                 reader.seal()
-        self._sa = cfg.source_address
+        for w in self.warnings[len(loaded.warnings) :]:
+            log.warning("%s", w)
 
     def _add(self, kind: str, message: DbcMessage, field: SignalField | None) -> None:
         j1939 = _j1939(message)
@@ -285,31 +287,141 @@ class VehicleCodec:
 
     # -- set-up -------------------------------------------------------------------------------
 
+    def _resolve(
+        self, kind: str, msg_name: str, sig_name: str, spns: list[int]
+    ) -> tuple[DbcMessage, str, int | None] | None:
+        """The message and signal of ``kind`` by name, or ("auto") by SPN / PGN; None when an
+        optional kind (distance) is not in the DBC. VehicleError names what was looked for."""
+        path = self.config.dbc_path
+        where_m, where_s = f"vehicle.{kind}_message", f"vehicle.{kind}_signal"
+        sa = self.config.source_for(kind)
+        wanted = " or ".join(f"SPN {n} ({_param_name(n)})" for n in spns)
+        if msg_name != AUTO:
+            msg = self._message(msg_name, where_m)
+            if sig_name != AUTO:
+                sig = _signal(msg, sig_name)
+                self.found[kind] = f"{msg.name}.{sig_name} (by name)"
+                return msg, sig_name, spn_of(sig) if sig is not None else None
+            for n in spns:
+                hit = find_parameter(_OneMessage(msg), n)
+                if hit is not None:
+                    self.found[kind] = f"{msg.name}.{hit[1].name} ({hit[2]})"
+                    return msg, hit[1].name, n
+            names = sorted(sg.name for sg in msg.signals)
+            raise VehicleError(
+                f"{path}: message {msg.name!r} ({where_m}) has no signal with {wanted}; name it "
+                f"with {where_s} (it has {names})"
+            )
+        if sig_name != AUTO:
+            carriers = [m for m in self.db.messages if _signal(m, sig_name) is not None]
+            if not carriers:
+                raise VehicleError(
+                    f"{path}: no message has a signal {sig_name!r} ({where_s}); set {where_m} "
+                    "or leave both \"auto\" to find it by SPN"
+                )
+            msg = next((m for m in carriers if sa is not None and m.frame_id & 0xFF == sa), None)
+            msg = msg if msg is not None else carriers[0]
+            self.found[kind] = f"{msg.name}.{sig_name} (by signal name)"
+            return msg, sig_name, spn_of(_signal(msg, sig_name))
+        for n in spns:
+            hit = find_parameter(self.db, n, sa)
+            if hit is not None:
+                self.found[kind] = f"{hit[0].name}.{hit[1].name} ({hit[2]})"
+                return hit[0], hit[1].name, n
+        if kind == SPEED:
+            raise VehicleError(
+                f"{path}: no signal for {wanted} ({where_m} and {where_s} are \"auto\": looked "
+                "for an SPN attribute and the standard J1939 position); name them in the config "
+                "(for example speed_message = \"CCVS1\", speed_signal = "
+                "\"WheelBasedVehicleSpeed\")"
+            )
+        self.found[kind] = f"none (no {wanted} in the DBC)"
+        return None
+
+    def _resolve_motion(self) -> None:
+        cfg = self.config
+        msg: DbcMessage | None = None
+        names: list[str | None] = []
+        for opt, spn in ((cfg.motion_signal, 1611), (cfg.direction_signal, 1619)):
+            if opt is None:
+                names.append(None)
+                continue
+            if opt != AUTO:
+                if msg is None and cfg.motion_message == AUTO:
+                    carriers = [m for m in self.db.messages if _signal(m, opt) is not None]
+                    msg = carriers[0] if carriers else None
+                names.append(opt)
+                continue
+            if msg is None:
+                if cfg.motion_message not in (AUTO, None):
+                    msg = self._message(cfg.motion_message, "vehicle.motion_message")
+                else:
+                    hit = find_parameter(self.db, spn, cfg.source_for(MOTION))
+                    msg = hit[0] if hit is not None else None
+            hit = find_parameter(_OneMessage(msg), spn) if msg is not None else None
+            names.append(hit[1].name if hit is not None else None)
+        if msg is None and cfg.motion_message not in (AUTO, None):
+            msg = self._message(cfg.motion_message, "vehicle.motion_message")
+        if msg is None or not any(names):
+            self.found[MOTION] = "none (no SPN 1611/1619 in the DBC)"
+            return
+        moving = (
+            SignalField(msg, names[0], "vehicle.motion_signal") if names[0] is not None else None
+        )
+        reverse = (
+            SignalField(msg, names[1], "vehicle.direction_signal")
+            if names[1] is not None
+            else None
+        )
+        self._motion = (moving, reverse)
+        self.found[MOTION] = f"{msg.name}." + "/".join(n for n in names if n)
+        self._add(MOTION, msg, None)
+
     def _message(self, name: str, where: str) -> DbcMessage:
         try:
             msg: DbcMessage = self.db.get_message_by_name(name)
         except KeyError:
             names = sorted(m.name for m in self.db.messages)
+            shown = names if len(names) <= 30 else [*names[:30], f"... {len(names) - 30} more"]
             raise VehicleError(
-                f"{self.config.dbc_path}: no message {name!r} ({where}); it has {names}"
+                f"{self.config.dbc_path}: no message {name!r} ({where}); it has {shown}"
             ) from None
         return msg
 
-    def _field(self, message: DbcMessage, name: str, where: str) -> SignalField:
-        try:
-            sig = message.get_signal_by_name(name)
-        except KeyError:
-            sig = None
+    def _field(
+        self, message: DbcMessage, name: str, where: str, spn: int | None = None
+    ) -> SignalField:
+        sig = _signal(message, name)
         units = _SPEED_UNITS if where.endswith("speed_signal") else _DISTANCE_UNITS
         unit = (sig.unit or "").strip() if sig is not None else ""
+        label = f"{self.config.dbc_path}: signal {message.name}.{name}"
+        param = PARAMETERS.get(spn) if spn is not None else None
+        if sig is not None and param is not None:
+            fixed = _unit_slip(float(sig.scale), unit, units, param.si_per_bit)
+            if fixed is not None and fixed != unit:
+                self.warnings.append(
+                    f"{label} (SPN {param.spn}) is declared in {unit or 'no unit'!r} with factor "
+                    f"{sig.scale:g}: J1939-71 gives {_si_text(param.si_per_bit, units)} per bit, "
+                    f"so it is read as {sig.scale:g} {fixed} per bit"
+                )
+                unit = fixed
+            elif fixed is None and unit in units:
+                per_bit = float(sig.scale) * units[unit][0] / units[unit][1]
+                self.warnings.append(
+                    f"{label} (SPN {param.spn}) has {per_bit:g} SI units per bit where J1939-71 "
+                    f"gives {param.si_per_bit:g}: the DBC is followed"
+                )
         if sig is not None and unit not in units:
             raise VehicleError(
-                f"{self.config.dbc_path}: signal {message.name}.{name} ({where}) has unit "
-                f"{unit!r}; expected one of {sorted(units)}"
+                f"{label} ({where}) has unit {unit!r}; expected one of {sorted(units)}"
             )
         return SignalField(
             message, name, f"{self.config.dbc_path}, {where}", units.get(unit, (1.0, 1.0))
         )
+
+    def has(self, kind: str) -> bool:
+        """Whether a ``kind`` ("speed", "distance", "motion") message is in use."""
+        return kind in self._kind_msg
 
     def field(self, kind: str) -> SignalField:
         """The value signal of ``kind`` ("speed" or "distance")."""
@@ -330,8 +442,8 @@ class VehicleCodec:
     def decode(
         self, msg: can.Message, t: float | None = None
     ) -> Reading | Undecodable | tuple[Reading, ...] | None:
-        """Decode one frame: None for an identifier that is not configured (or another source
-        address), :class:`Undecodable` for a malformed one, a :class:`Reading` (a tuple of them
+        """Decode one frame: None for an identifier that is not configured,
+        :class:`Undecodable` for a malformed one, a :class:`Reading` (a tuple of them
         when one message carries two kinds). ``t`` overrides the frame's timestamp (s)."""
         aid = msg.arbitration_id
         if msg.is_extended_id:
@@ -340,9 +452,11 @@ class VehicleCodec:
                 tg = self._ext.get(aid)
                 if tg is None:
                     return None
-            elif self._sa is not None and aid & 0xFF != self._sa:
-                return None
+                source = None
+            else:
+                source = aid & 0xFF
         else:
+            source = None
             tg = self._std.get(aid)
             if tg is None:
                 return None
@@ -354,19 +468,26 @@ class VehicleCodec:
         if f is not None:
             raw = f.raw(data)
             problem = f.problem(raw)
-            return Reading(tg.kind, ts, None if problem else f.si(raw), raw, problem)
+            return Reading(
+                tg.kind, ts, None if problem else f.si(raw), raw, problem, source=source
+            )
         out: list[Reading] = []
         for kind, f in tg.values:
             raw = f.raw(data)
             problem = f.problem(raw)
-            out.append(Reading(kind, ts, None if problem else f.si(raw), raw, problem))
+            out.append(
+                Reading(kind, ts, None if problem else f.si(raw), raw, problem, source=source)
+            )
         if tg.moving is not None:
-            out.append(self._motion_reading(tg.moving, data, ts))
+            out.append(self._motion_reading(tg.moving, data, ts, source))
         return out[0] if len(out) == 1 else tuple(out)
 
     @staticmethod
     def _motion_reading(
-        fields: tuple[SignalField | None, SignalField | None], data: bytes | bytearray, ts: float
+        fields: tuple[SignalField | None, SignalField | None],
+        data: bytes | bytearray,
+        ts: float,
+        source: int | None,
     ) -> Reading:
         flags: list[bool | None] = []
         raw_moving = 0
@@ -378,7 +499,7 @@ class VehicleCodec:
             if i == 0:
                 raw_moving = raw
             flags.append(None if f.problem(raw) else raw != 0)
-        return Reading(MOTION, ts, None, raw_moving, None, flags[0], flags[1])
+        return Reading(MOTION, ts, None, raw_moving, None, flags[0], flags[1], source)
 
     @staticmethod
     def _bad(tg: _Reader, msg: can.Message, ts: float) -> Undecodable:
@@ -411,7 +532,7 @@ class VehicleCodec:
         values.update(raw)
         data = dbc.encode(values, scaling=False, padding=j1939, strict=False)
         aid = dbc.frame_id
-        sa = source_address if source_address is not None else self._sa
+        sa = source_address if source_address is not None else self.config.source_for(kind)
         if j1939 and sa is not None:
             aid = (aid & ~0xFF) | (sa & 0xFF)
         return can.Message(
@@ -513,17 +634,51 @@ def _j1939(message: DbcMessage) -> bool:
     return bool(message.protocol == "j1939" and message.is_extended_frame)
 
 
-@lru_cache(maxsize=8)
-def _load_dbc(path: str, mtime_ns: int, size: int) -> Any:
-    """The parsed DBC (cached per file version: the edge and tests build several codecs)."""
+def _signal(message: DbcMessage, name: str) -> Any:
     try:
-        return cantools.database.load_file(path, database_format="dbc", strict=True)
-    except FileNotFoundError:
-        raise VehicleError(f"{path}: no such DBC file (vehicle.dbc)") from None
-    except OSError as exc:
-        raise VehicleError(f"{path}: cannot read the DBC file: {exc}") from None
-    except Exception as exc:  # cantools raises its own ParseError/UnsupportedDatabaseFormatError
-        raise VehicleError(f"{path}: not a valid DBC file: {exc}") from None
+        return message.get_signal_by_name(name)
+    except KeyError:
+        return None
+
+
+class _OneMessage:
+    """A stand-in database holding one message, to search it with :func:`find_parameter`."""
+
+    def __init__(self, message: DbcMessage) -> None:
+        self.messages = [message]
+
+
+def _param_name(spn: int) -> str:
+    p = PARAMETERS.get(spn)
+    return p.name.lower() if p is not None else "a parameter"
+
+
+def _unit_slip(
+    scale: float, unit: str, units: dict[str, tuple[float, float]], si_per_bit: float
+) -> str | None:
+    """The unit that makes ``scale`` the J1939 resolution ``si_per_bit``: ``unit`` itself when
+    the DBC is right, another when it names the wrong one (SPN 917 "km" with factor 5: 5 m),
+    None when no unit does (a non-standard scale)."""
+
+    def per_bit(u: str) -> float:
+        mul, div = units[u]
+        return scale * mul / div
+
+    def close(a: float) -> bool:
+        return abs(a - si_per_bit) <= 1e-9 * si_per_bit
+
+    if unit in units and close(per_bit(unit)):
+        return unit
+    for u in units:
+        if close(per_bit(u)):
+            return u
+    return None
+
+
+def _si_text(si_per_bit: float, units: dict[str, tuple[float, float]]) -> str:
+    if "m/s" in units:
+        return f"{si_per_bit * 3.6:g} km/h"
+    return f"{si_per_bit:g} m"
 
 
 @lru_cache(maxsize=1)

@@ -1,5 +1,6 @@
 """``VehicleConfig``: where the CAN frames come from, which DBC signals carry speed and distance,
-and the plausibility limits. The edge TOML embeds it as its ``[vehicle]`` table."""
+which sender to take them from, and the plausibility limits. The edge TOML embeds it as its
+``[vehicle_can]`` table; ``railfbg replay`` and ``railfbg can-info`` read the same table."""
 
 from __future__ import annotations
 
@@ -13,6 +14,10 @@ DEFAULT_DBC = Path(__file__).with_name("vehicle.dbc")
 
 CLOCKS = ("host", "bus")
 _OPTIONAL_NAMES = ("distance_message", "motion_message", "motion_signal", "direction_signal")
+#: A message or signal name of "auto": found by SPN / PGN in the DBC (railfbg.vehicle.dbc).
+AUTO = "auto"
+_SOURCES = ("source_address", "speed_source_address", "distance_source_address",
+            "motion_source_address")  # fmt: skip
 ODOMETRY = ("auto", "speed")
 
 
@@ -29,10 +34,22 @@ class VehicleConfig:
     (socketcan on the car; "virtual" or any other python-can interface by config; ``bitrate`` in
     bit/s, None leaves the interface's own, as socketcan sets it with ``ip link``).
 
-    ``dbc`` is a DBC file (None = the packaged J1939 one); ``*_message``/``*_signal`` name the
-    signals used. The speed signal must be in km/h or m/s (its DBC unit says which); the distance
-    signal in m or km. ``distance_message`` or ``motion_message`` None means the vehicle does not
-    send one. ``source_address`` accepts only frames from that J1939 source address (None: any).
+    ``dbc`` is a DBC file (None = the packaged J1939 one). ``*_message``/``*_signal`` name the
+    signals used; "auto" (the default) finds them by J1939 parameter whatever the names: the
+    signal with the ``SPN`` attribute ``speed_spn`` (84, wheel-based vehicle speed), the first
+    of ``distance_spns`` present (917 high-resolution total distance, then 245 total
+    distance), motion 1611 and direction 1619, or in a DBC without SPN attributes the signal
+    at the parameter's standard J1939-71 place in a message of its PGN. The speed signal's
+    unit must be km/h, m/s or mph, the distance's m, km or mi (read from the DBC; known slips
+    of J1939 DBCs are corrected with a warning). ``distance_message`` or ``motion_message``
+    None (written "none") means the vehicle does not send one.
+
+    ``source_address`` takes every J1939 parameter from that sender only;
+    ``speed_source_address`` / ``distance_source_address`` / ``motion_source_address`` set it
+    per parameter. Without one, the first sender that delivers a valid value (not a J1939
+    "not available" / error code) is chosen and the others are counted and ignored: two
+    senders' streams are never mixed. A chosen sender silent for ``sender_timeout_s`` (s) is
+    replaced by the next one that delivers a valid value.
 
     ``stale_s`` (s): no speed frame for this long makes the speed stale. ``max_speed_mps`` (m/s)
     and ``max_accel_mps2`` (m/s^2) bound what is plausible. ``history_s`` (s) is how far back
@@ -47,14 +64,20 @@ class VehicleConfig:
     bitrate: int | None = None
     bus_kwargs: dict[str, Any] = field(default_factory=dict)
     dbc: str | None = None
-    speed_message: str = "CCVS1"
-    speed_signal: str = "WheelBasedVehicleSpeed"
-    distance_message: str | None = "VDHR"
-    distance_signal: str = "HiResTotalVehicleDistance"
-    motion_message: str | None = "TCO1"
-    motion_signal: str | None = "VehicleMotion"
-    direction_signal: str | None = "DirectionIndicator"
+    speed_message: str = AUTO
+    speed_signal: str = AUTO
+    speed_spn: int = 84
+    distance_message: str | None = AUTO
+    distance_signal: str = AUTO
+    distance_spns: list[int] = field(default_factory=lambda: [917, 245])
+    motion_message: str | None = AUTO
+    motion_signal: str | None = AUTO
+    direction_signal: str | None = AUTO
     source_address: int | None = None
+    speed_source_address: int | None = None
+    distance_source_address: int | None = None
+    motion_source_address: int | None = None
+    sender_timeout_s: float = 2.0
     stale_s: float = 0.5
     max_speed_mps: float = 50.0
     max_accel_mps2: float = 3.0
@@ -92,15 +115,20 @@ class VehicleConfig:
             isinstance(k, str) for k in self.bus_kwargs
         ):
             raise VehicleError(f"vehicle.bus_kwargs must be a table, got {self.bus_kwargs!r}")
-        if self.source_address is not None and (
-            isinstance(self.source_address, bool)
-            or not isinstance(self.source_address, int)
-            or not 0 <= self.source_address <= 253
-        ):
+        for name in _SOURCES:
+            sa = getattr(self, name)
+            if sa is not None and (
+                isinstance(sa, bool) or not isinstance(sa, int) or not 0 <= sa <= 253
+            ):
+                raise VehicleError(f"vehicle.{name} must be a J1939 address 0..253, got {sa!r}")
+        _spn("speed_spn", self.speed_spn)
+        if not isinstance(self.distance_spns, list) or not self.distance_spns:
             raise VehicleError(
-                f"vehicle.source_address must be a J1939 address 0..253, "
-                f"got {self.source_address!r}"
+                f"vehicle.distance_spns must be a list of SPN numbers, got {self.distance_spns!r}"
             )
+        for spn in self.distance_spns:
+            _spn("distance_spns", spn)
+        _number("sender_timeout_s", self.sender_timeout_s, 0.05, 3600.0)
         _number("stale_s", self.stale_s, 0.01, 60.0)
         _number("max_speed_mps", self.max_speed_mps, 0.1, 200.0)
         _number("max_accel_mps2", self.max_accel_mps2, 0.01, 50.0)
@@ -110,6 +138,12 @@ class VehicleConfig:
         if self.clock not in CLOCKS:
             raise VehicleError(f"vehicle.clock must be one of {CLOCKS}, got {self.clock!r}")
 
+    def source_for(self, kind: str) -> int | None:
+        """The configured J1939 source address of ``kind`` ("speed", "distance", "motion"):
+        its own setting, else ``source_address``; None = chosen by the reader."""
+        own: int | None = getattr(self, f"{kind}_source_address")
+        return own if own is not None else self.source_address
+
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (TOML/JSON-able: TOML has no null, so a None message or signal name is
         written "none" and other None fields, whose default is None, are left out)."""
@@ -118,13 +152,15 @@ class VehicleConfig:
             value = getattr(self, f.name)
             if value is None and f.name in _OPTIONAL_NAMES:
                 out[f.name] = "none"
+            elif isinstance(value, (dict, list)):
+                out[f.name] = type(value)(value)
             elif value is not None:
-                out[f.name] = dict(value) if isinstance(value, dict) else value
+                out[f.name] = value
         return out
 
     @classmethod
     def from_dict(cls, data: Any, where: str = "vehicle") -> VehicleConfig:
-        """Build from a plain dict (the ``[vehicle]`` table); unknown keys and wrong types are a
+        """Build from a plain dict (the ``[vehicle_can]`` table); unknown keys and wrong types are a
         :class:`VehicleError` naming the field. A "none" string sets an optional name to None
         (TOML cannot write null)."""
         if not isinstance(data, dict):
@@ -137,7 +173,7 @@ class VehicleConfig:
         for name in _OPTIONAL_NAMES:
             if isinstance(kwargs.get(name), str) and kwargs[name].lower() == "none":
                 kwargs[name] = None
-        for name in ("stale_s", "max_speed_mps", "max_accel_mps2", "history_s"):
+        for name in ("stale_s", "max_speed_mps", "max_accel_mps2", "history_s", "sender_timeout_s"):
             if isinstance(kwargs.get(name), int) and not isinstance(kwargs[name], bool):
                 kwargs[name] = float(kwargs[name])
         try:
@@ -151,6 +187,11 @@ class VehicleConfig:
 def _text(name: str, value: object) -> None:
     if not isinstance(value, str) or not value.strip():
         raise VehicleError(f"vehicle.{name} must be a non-empty string, got {value!r}")
+
+
+def _spn(name: str, value: object) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 524287:
+        raise VehicleError(f"vehicle.{name} must be SPN numbers 1..524287, got {value!r}")
 
 
 def _number(name: str, value: object, lo: float, hi: float) -> None:

@@ -45,6 +45,11 @@ class VehicleCounters:
     frame") to its count; ``last_problem`` describes the latest of either. ``stale_stretches``
     counts gaps between speed frames longer than ``stale_s``, ``stale_total_s`` their length (s).
     ``speed_reseeds`` counts references replaced by a run of consistent frames.
+
+    ``senders`` counts, per parameter ("speed", "distance", "motion") and J1939 source address
+    ("0x00"; "-" for a non-J1939 message), the frames seen, those with a valid value and those
+    used; ``chosen_senders`` is the sender each parameter is read from, ``sender_switches``
+    how often a silent sender was replaced by another.
     """
 
     frames: int = 0
@@ -64,6 +69,9 @@ class VehicleCounters:
     distance_wraps: int = 0
     odometry_corrections: int = 0
     bus_errors: int = 0
+    senders: dict[str, dict[str, dict[str, int]]] = field(default_factory=dict)
+    chosen_senders: dict[str, str] = field(default_factory=dict)
+    sender_switches: int = 0
     last_problem: str | None = None
 
 
@@ -119,8 +127,16 @@ class Odometer:
         self._vmax = cfg.max_speed_mps
         self._amax = cfg.max_accel_mps2
         self._res = _resolution(self.codec, SPEED)
-        self._dq = _resolution(self.codec, DISTANCE) if cfg.distance_message else 0.0
-        self._drange = _valid_max(self.codec) if cfg.distance_message else 0.0
+        has_distance = self.codec.has(DISTANCE)
+        self._dq = _resolution(self.codec, DISTANCE) if has_distance else 0.0
+        self._drange = _valid_max(self.codec) if has_distance else 0.0
+        # one sender per parameter: configured, or the first with a valid value
+        self._fixed = {k: cfg.source_for(k) for k in (SPEED, DISTANCE, MOTION)}
+        self._chosen: dict[str, int] = {}
+        self._chosen_valid_t: dict[str, float] = {}
+        self._senders: dict[str, dict[int | None, list[int]]] = {}
+        self._switches = 0
+        self._switch_s = cfg.sender_timeout_s
         self._use_distance = cfg.odometry == "auto"
         cap = int(cfg.history_s * 200) + 16
         self._ht: deque[float] = deque(maxlen=cap)
@@ -178,7 +194,10 @@ class Odometer:
         return out
 
     def feed_reading(self, r: Reading) -> None:
-        """Take one decoded reading (what :meth:`feed` does after decoding)."""
+        """Take one decoded reading (what :meth:`feed` does after decoding); readings of a
+        sender other than the parameter's chosen one are counted and dropped."""
+        if not self._from_chosen(r):
+            return
         if self._last_t is None or r.t > self._last_t:
             self._last_t = r.t
         if r.kind == SPEED:
@@ -188,6 +207,46 @@ class Odometer:
         elif r.kind == MOTION:
             self._motion_frames += 1
             self._moving, self._reverse = r.moving, r.reverse
+
+    def _from_chosen(self, r: Reading) -> bool:
+        """Count ``r`` under its sender and say whether it comes from the chosen one: the
+        configured address, else the first sender with a valid value, replaced only when it
+        has had no valid value for ``sender_timeout_s`` and another one has (until then,
+        invalid readings of any sender pass)."""
+        kind, src = r.kind, r.source
+        stats = self._senders.setdefault(kind, {}).setdefault(src, [0, 0, 0])
+        stats[0] += 1
+        valid = r.problem is None and (
+            r.value is not None or (kind == MOTION and (r.moving, r.reverse) != (None, None))
+        )
+        if valid:
+            stats[1] += 1
+        if src is None:  # not J1939: one sender by construction
+            stats[2] += 1
+            return True
+        fixed = self._fixed[kind]
+        if fixed is not None:
+            ok = src == fixed
+        else:
+            chosen = self._chosen.get(kind)
+            if chosen != src and valid:
+                if chosen is None:
+                    self._chosen[kind] = src
+                elif r.t - self._chosen_valid_t[kind] > self._switch_s:
+                    self._switches += 1
+                    self.last_problem = (
+                        f"t={r.t:.6f} s: {kind} sender 0x{chosen:02X} had no valid value for "
+                        f"{r.t - self._chosen_valid_t[kind]:.1f} s; now reading 0x{src:02X}"
+                    )
+                    self._chosen[kind] = src
+            # Until one sender has delivered a value, invalid readings pass: they carry no
+            # value to mix, and say truthfully that nothing usable has come yet.
+            ok = self._chosen.get(kind, src) == src
+        if ok:
+            stats[2] += 1
+            if valid:
+                self._chosen_valid_t[kind] = r.t
+        return ok
 
     def _flag(self, key: str, t: float, detail: str) -> None:
         self._implausible[key] = self._implausible.get(key, 0) + 1
@@ -375,6 +434,16 @@ class Odometer:
             distance_wraps=self._wraps,
             odometry_corrections=self._corrections,
             bus_errors=self.bus_errors,
+            senders={
+                kind: {
+                    _sa_name(sa): {"frames": n[0], "valid": n[1], "used": n[2]}
+                    for sa, n in sorted(by.items(), key=lambda kv: -1 if kv[0] is None else kv[0])
+                }
+                for kind, by in self._senders.items()
+            },
+            chosen_senders={k: _sa_name(v) for k, v in self._chosen.items()}
+            | {k: _sa_name(v) for k, v in self._fixed.items() if v is not None},
+            sender_switches=self._switches,
             last_problem=self.last_problem,
         )
 
@@ -434,6 +503,10 @@ class Odometer:
         if t1 == t0:
             return p1
         return p0 + (p1 - p0) * (t - t0) / (t1 - t0)
+
+
+def _sa_name(sa: int | None) -> str:
+    return "-" if sa is None else f"0x{sa:02X}"
 
 
 def _resolution(codec: VehicleCodec, kind: str) -> float:
