@@ -94,7 +94,7 @@ def load_dbc(path: Path) -> LoadedDbc:
     return loaded
 
 
-_UNUSED_VAL = re.compile(r"^\s*VAL_ (\d+) (\w+)\s*$", re.M)
+_UNUSED_VAL = re.compile(r"VAL_ (\d+) (\w+)")
 
 
 @lru_cache(maxsize=8)
