@@ -239,7 +239,7 @@ def test_history_queryable_and_cli(tmp_path: Path) -> None:
             text=True,
             timeout=30,
         )
-        assert bad.returncode == 2 and "none.db" in bad.stderr
+        assert bad.returncode == 1 and "none.db" in bad.stderr
     finally:
         collector.stop()
     table = subprocess.run(

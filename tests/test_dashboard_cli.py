@@ -111,7 +111,7 @@ def test_dashboard_command_errors(tmp_path: Path, argv: list[str], message: str)
     Path(f"{db}.auth").write_text("no-colon\n")
     args = [a.format(tmp=tmp_path, db=db) for a in argv]
     proc = Proc([*RAILFBG, "dashboard", "--http", "127.0.0.1:0", *args], "dashboard")
-    assert proc.wait(30) == 2
+    assert proc.wait(30) == 1
     assert any(message in line for line in proc.err), proc.tail()
 
 

@@ -175,11 +175,11 @@ def test_train_evaluate_and_inspect_through_the_cli(corpus: Path, tmp_path: Path
 
 def test_cli_errors_name_what_is_wrong(tmp_path: Path) -> None:
     r = _cli("train", tmp_path / "nowhere", "-o", tmp_path / "m.npz")
-    assert r.returncode == 2 and "manifest.json" in r.stderr
+    assert r.returncode == 1 and "manifest.json" in r.stderr
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a zip")
     r = _cli("model-info", bad)
-    assert r.returncode == 2 and "bad.npz" in r.stderr
+    assert r.returncode == 1 and "bad.npz" in r.stderr
     r = _cli("evaluate", "--test", tmp_path, "--train", tmp_path, "-o", tmp_path, "--snr", "x")
     assert r.returncode == 2 and "--snr" in r.stderr
 

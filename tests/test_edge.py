@@ -102,7 +102,7 @@ def test_run_check_validates_the_config(tmp_path: Path) -> None:
     r = _cli("run", _toml(tmp_path, GOOD), "--check")
     assert r.returncode == 0 and "ok" in r.stdout
     r = _cli("run", _toml(tmp_path, GOOD.replace("fixed_mps = 20.0", "fixed_mps = -1")), "--check")
-    assert r.returncode == 2 and "speed.fixed_mps" in r.stderr
+    assert r.returncode == 1 and "speed.fixed_mps" in r.stderr
 
 
 # -- pairing -----------------------------------------------------------------------------------
@@ -307,7 +307,7 @@ def test_replay_reports_what_and_where(break_capture: tuple[Path, Path]) -> None
     kinds = {(d["side"], d["kind"]) for d in out["detections"]}
     assert ("left", "break") in kinds
     r = _cli("replay", cap.with_suffix(".nope"), "--calibration", cal)
-    assert r.returncode == 2 and "no such capture" in r.stderr
+    assert r.returncode == 1 and "no such capture" in r.stderr
 
 
 def test_run_stops_cleanly_on_sigterm(break_capture: tuple[Path, Path], tmp_path: Path) -> None:

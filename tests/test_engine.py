@@ -367,7 +367,7 @@ def test_record_cli_writes_a_valid_capture(
     assert "recording udp://127.0.0.1:" in text and "0 frames" in text
     cap = read_capture(out)
     assert cap.n_samples == 0 and cap.stats["bad_frames"] == 0
-    assert main(["record", "tcp://x:1", "-o", str(out)]) == 2
+    assert main(["record", "tcp://x:1", "-o", str(out)]) == 1
     assert main(["record", "udp://127.0.0.1:0", "-o", str(out), "--seconds", "-1"]) == 2
 
 

@@ -57,7 +57,7 @@ def test_nonsense_arguments_are_one_line_errors(tmp_path) -> None:
     assert r.returncode == 2 and "--duration" in r.stderr and "Traceback" not in r.stderr
     (tmp_path / "junk.rfbg").write_bytes(b"junk")
     r = railfbg("capture-info", str(tmp_path / "junk.rfbg"))
-    assert r.returncode == 2 and "junk.rfbg" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 1 and "junk.rfbg" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_calibrate_grating_from_a_wavelength_sweep(tmp_path) -> None:
@@ -137,7 +137,7 @@ def test_calibrate_sensitivity_from_a_shaker_run(tmp_path) -> None:
     one = accel.copy()
     one[:, 3:5] = 0
     r = shaker_run("one", one, seed=3)
-    assert r.returncode == 2 and "three axes" in r.stderr
+    assert r.returncode == 1 and "three axes" in r.stderr
 
 
 def _save(cal: Calibration, path: Path) -> Path:

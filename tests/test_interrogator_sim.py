@@ -296,6 +296,6 @@ def test_bad_options_are_refused(tmp_path: Path) -> None:
 def test_the_command_line_reports_a_bad_trip_in_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    assert main(["interrogator-sim", str(tmp_path / "missing.toml")]) == 2
+    assert main(["interrogator-sim", str(tmp_path / "missing.toml")]) == 1
     err = capsys.readouterr().err
     assert "missing.toml: cannot read the trip file" in err

@@ -245,7 +245,7 @@ def test_cli_simulate_writes_npz_and_png(
     assert png.stat().st_size > 10000
     bad = tmp_path / "bad.toml"
     bad.write_text("speed = 'fast'\n")
-    assert main(["simulate", str(bad), "-o", str(out)]) == 2
+    assert main(["simulate", str(bad), "-o", str(out)]) == 1
     assert "speed" in capsys.readouterr().err
 
 
@@ -305,4 +305,4 @@ def test_cli_parser_does_not_import_the_simulator() -> None:
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, check=True
     ).stdout
-    assert out.strip() == "['railfbg.sim.commands']"
+    assert out.strip() == "[]"  # --help imports no command module at all

@@ -97,7 +97,7 @@ def test_malformed_scheduler_address_fails_through_the_cli(
 ) -> None:
     f = tmp_path / "sweep.toml"
     f.write_text(SWEEP)
-    assert main(["sweep", str(f), "-o", str(tmp_path / "o"), "--scheduler", "nonsense://x"]) == 2
+    assert main(["sweep", str(f), "-o", str(tmp_path / "o"), "--scheduler", "nonsense://x"]) == 1
     err = capsys.readouterr().err
     assert "nonsense://x" in err and "scheduler" in err
     assert not (tmp_path / "o").exists()

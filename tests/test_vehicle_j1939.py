@@ -12,9 +12,9 @@ import can
 import pytest
 
 from railfbg.vehicle import (
+    DEFAULT_DBC,
     FRESH,
     IMPLAUSIBLE,
-    DEFAULT_DBC,
     Odometer,
     VehicleCodec,
     VehicleConfig,
@@ -48,9 +48,7 @@ def test_the_vector_dbc_loads_with_warnings_naming_what_was_skipped_and_correcte
     assert slip in caplog.text
     # found by SPN attribute, names as the vendor spells them
     assert codec.found["speed"] == "CCVS.WheelBasedVehicleSpeed (SPN 84 attribute)"
-    assert codec.found["distance"] == (
-        "VDHR.HghRslutionTotalVehicleDistance (SPN 917 attribute)"
-    )
+    assert codec.found["distance"] == ("VDHR.HghRslutionTotalVehicleDistance (SPN 917 attribute)")
     assert codec.field("distance").resolution == 5.0
     assert codec.field("speed").resolution == pytest.approx(1 / 256 / 3.6, rel=1e-12)
     assert not codec.has("motion")
@@ -134,16 +132,16 @@ def test_a_dbc_without_spn_attributes_is_read_by_pgn_and_standard_position(
 
 
 def test_names_still_win_and_a_missing_speed_parameter_is_named(tmp_path: Path) -> None:
-    codec = VehicleCodec(
-        VehicleConfig(speed_message="TCO1", speed_signal="TachographVehicleSpeed")
-    )
+    codec = VehicleCodec(VehicleConfig(speed_message="TCO1", speed_signal="TachographVehicleSpeed"))
     assert codec.found["speed"] == "TCO1.TachographVehicleSpeed (by name)"
     only_eec1 = tmp_path / "eec1.dbc"
     only_eec1.write_text(
-        CSS.read_text().replace(
+        CSS.read_text()
+        .replace(
             ' SG_ WheelBasedVehicleSpeed : 8|16@1+ (0.00390625,0) [0|250.996] "km/h"',
             ' SG_ WheelBasedVehicleSpeed : 8|8@1+ (1,0) [0|250] "km/h"',
-        ).replace('BA_ "SPN" SG_ 2566844926 WheelBasedVehicleSpeed 84;', "")
+        )
+        .replace('BA_ "SPN" SG_ 2566844926 WheelBasedVehicleSpeed 84;', "")
     )
     with pytest.raises(VehicleError, match=r"no signal for SPN 84 \(wheel-based vehicle speed\)"):
         VehicleCodec(VehicleConfig(dbc=str(only_eec1)))

@@ -115,9 +115,9 @@ def test_can_info_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     out = capsys.readouterr().out
     assert "odometry     412.5 m (from speed)" in out and "1 stretches" in out
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert main(["can-info", str(tmp_path / "nope.log")]) == 2
+    assert main(["can-info", str(tmp_path / "nope.log")]) == 1
     assert "nope.log: no such CAN log file" in capsys.readouterr().err
-    assert main(["can-info", str(FIXTURE_LOG), "--speed", "CCVS1.Nope"]) == 2
+    assert main(["can-info", str(FIXTURE_LOG), "--speed", "CCVS1.Nope"]) == 1
     assert "no signal 'Nope'" in capsys.readouterr().err
-    assert main(["can-info", str(FIXTURE_LOG), "--dbc", str(tmp_path / "x.dbc")]) == 2
+    assert main(["can-info", str(FIXTURE_LOG), "--dbc", str(tmp_path / "x.dbc")]) == 1
     assert "x.dbc: no such DBC file" in capsys.readouterr().err

@@ -10,11 +10,20 @@ Subpackages (imported on demand so that the pure-Python parts work without the c
 
 from __future__ import annotations
 
-from importlib import metadata as _metadata
-
-try:
-    __version__ = _metadata.version("railfbg")
-except _metadata.PackageNotFoundError:  # running from a source tree without an install
-    __version__ = "0+unknown"
+from typing import Any
 
 __all__ = ["__version__"]
+
+
+def __getattr__(name: str) -> Any:
+    # importlib.metadata costs ~50 ms: read the version only when someone asks for it.
+    if name == "__version__":
+        from importlib import metadata
+
+        try:
+            version = metadata.version("railfbg")
+        except metadata.PackageNotFoundError:  # running from a source tree without an install
+            version = "0+unknown"
+        globals()["__version__"] = version
+        return version
+    raise AttributeError(f"module 'railfbg' has no attribute {name!r}")

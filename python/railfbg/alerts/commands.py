@@ -173,10 +173,10 @@ def _table(rows: list[list[str]], header: list[str]) -> None:
 def _remote(args: argparse.Namespace, prefix: str) -> list[dict[str, Any]]:
     import zenoh
 
-    from railfbg.cli import CommandError
+    from railfbg.cli import CommandError, UsageError
 
     if not args.connect:
-        raise CommandError("give --db FILE or --connect ENDPOINT")
+        raise UsageError("give --db FILE or --connect ENDPOINT")
     params = {
         k: str(v)
         for k, v in (
@@ -216,7 +216,7 @@ def cmd_alerts(args: argparse.Namespace) -> int:
     from railfbg.alerts.schema import alert_from_dict
     from railfbg.alerts.sites import group_sites
     from railfbg.alerts.store import AlertStore, HistoryFilter
-    from railfbg.cli import CommandError
+    from railfbg.cli import CommandError, UsageError
 
     flt = HistoryFilter(
         fleet=args.fleet,
@@ -236,7 +236,7 @@ def cmd_alerts(args: argparse.Namespace) -> int:
             raise CommandError(str(exc)) from None
     if args.rejected:
         if store is None:
-            raise CommandError("--rejected needs --db")
+            raise UsageError("--rejected needs --db")
         rej = store.rejections(args.limit)
         if args.json:
             for r in rej:

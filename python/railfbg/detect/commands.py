@@ -86,12 +86,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _floats(text: str, what: str) -> list[float]:
-    from railfbg.cli import CommandError
+    from railfbg.cli import UsageError
 
     try:
         return [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
-        raise CommandError(f"{what}: not a comma-separated list of numbers: {text!r}") from None
+        raise UsageError(f"{what}: not a comma-separated list of numbers: {text!r}") from None
 
 
 def _passes(dirs: list[Path]) -> list[Any]:
@@ -110,12 +110,12 @@ def _passes(dirs: list[Path]) -> list[Any]:
 
 
 def _corpus(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
+    from railfbg.cli import UsageError
     from railfbg.detect.corpus import passes
     from railfbg.sim.sweep import Sweep, run_sweep, summary
 
     if args.passes < 1 or (args.workers is not None and args.workers < 1):
-        raise CommandError("--passes and --workers must be >= 1")
+        raise UsageError("--passes and --workers must be >= 1")
     sweep = Sweep(passes(args.passes, args.seed, split=args.split), passes_per_shard=20)
     manifest = run_sweep(sweep, args.output, workers=args.workers)
     print(f"{args.output}: {len(sweep.passes)} passes in {manifest['seconds']:.0f} s")

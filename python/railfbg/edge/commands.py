@@ -9,6 +9,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+from railfbg.vehicle.options import add_vehicle_args, vehicle_config
+
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``run``, ``replay`` and ``demo`` to the ``railfbg`` parser."""
@@ -38,8 +40,15 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     rp.add_argument("capture", type=Path, help="capture file (.rfbg)")
     rp.add_argument("--calibration", type=Path, required=True, help="calibration JSON")
     rp.add_argument("--pace", choices=("max", "recorded"), default="max")
-    rp.add_argument("--speed", type=float, default=None, help="fixed speed, m/s")
-    rp.add_argument("--can-log", type=Path, default=None, help="CAN log (.asc/.blf/.log)")
+    rp.add_argument("--speed-mps", type=float, default=None, help="fixed speed, m/s")
+    rp.add_argument("--speed", type=float, dest="speed_mps", help=argparse.SUPPRESS)  # < 0.2
+    rp.add_argument(
+        "--can-log",
+        type=Path,
+        default=None,
+        help="CAN log (.asc/.blf/.log) with the capture's speed; it must overlap the capture",
+    )
+    add_vehicle_args(rp, log=True)
     rp.add_argument("--model", default="default", help="detector model (.npz)")
     rp.add_argument("--left-column", type=int, default=2)
     rp.add_argument("--right-column", type=int, default=5)
@@ -84,25 +93,32 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _replay(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
+    from railfbg.cli import CommandError, UsageError
     from railfbg.edge.config import DetectorSection, EdgeConfig, InterrogatorSection
     from railfbg.edge.pipeline import TrackOdometry, outcomes
     from railfbg.edge.runtime import JsonLog, Runtime
 
+    if args.speed_mps is not None and not (
+        math.isfinite(args.speed_mps) and 0 <= args.speed_mps <= 150
+    ):
+        raise UsageError(f"--speed-mps must be 0..150 m/s, got {args.speed_mps}")
+    if not args.capture.is_file():
+        raise CommandError(f"{args.capture}: no such capture file")
+    if args.speed_mps is not None and args.can_log is not None:
+        raise UsageError("give --speed-mps or --can-log, not both")
     odometry = None
     if args.can_log is not None:
         from railfbg.vehicle.bus import read_log
         from railfbg.vehicle.config import VehicleError
 
         try:
-            track = read_log(args.can_log)
-        except VehicleError as exc:
+            vcfg = vehicle_config(args)
+            track = read_log(args.can_log, vcfg, offset_s=args.can_offset_s)
+            start_s, end_s = capture_span(args.capture)
+            track.require_overlap(start_s, end_s, f"the capture {args.capture}")
+        except (VehicleError, OSError, ValueError) as exc:
             raise CommandError(str(exc)) from None
-        odometry = TrackOdometry(track.t, track.speed_mps, track.position_m)
-    if args.speed is not None and not (math.isfinite(args.speed) and 0 <= args.speed <= 150):
-        raise CommandError(f"--speed must be 0..150 m/s, got {args.speed}")
-    if not args.capture.is_file():
-        raise CommandError(f"{args.capture}: no such capture file")
+        odometry = TrackOdometry(track.t, track.speed_mps, track.position_m, vcfg.stale_s)
     cfg = EdgeConfig(
         fleet="bench",
         vehicle="replay",
@@ -117,7 +133,7 @@ def _replay(args: argparse.Namespace) -> int:
         detector=DetectorSection(
             model=args.model, left_column=args.left_column, right_column=args.right_column
         ),
-        fixed_speed_mps=args.speed,
+        fixed_speed_mps=args.speed_mps,
         source_file="replay",
     )
     import io
@@ -198,6 +214,27 @@ def _demo(args: argparse.Namespace) -> int:
         )
     except DemoError as exc:
         raise CommandError(str(exc)) from None
+
+
+def capture_span(path: Path) -> tuple[float, float]:
+    """(first sample, end of the last frame) of a capture, Unix s, from its frame table (one
+    pass over the file in big blocks; the counts are not kept)."""
+    from railfbg.ingest.capture import CaptureReader
+
+    reader = CaptureReader(path, max_samples=1 << 20)
+    first: float | None = None
+    end = 0.0
+    for block in reader:
+        f = block.frames
+        if not len(f.timestamp_ns):
+            continue
+        rate = int(reader.layout["sample_rate_hz"]) if reader.layout else 1
+        if first is None:
+            first = int(f.timestamp_ns[0]) / 1e9
+        end = max(end, int(f.timestamp_ns[-1]) / 1e9 + int(f.n_samples[-1]) / rate)
+    if first is None:
+        raise ValueError(f"{path}: no frames in the capture")
+    return first, end
 
 
 def fault_line(counters: dict[str, Any]) -> str:

@@ -79,14 +79,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _record(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
+    from railfbg.cli import CommandError, UsageError
 
     if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
-        raise CommandError(f"--seconds must be a positive number, not {args.seconds}")
+        raise UsageError(f"--seconds must be a positive number, not {args.seconds}")
     if not str(args.source).startswith("udp://"):
         raise CommandError(f"source must be udp://HOST:PORT, not {args.source!r}")
     if args.jitter < 1:
-        raise CommandError(f"--jitter must be at least 1, not {args.jitter}")
+        raise UsageError(f"--jitter must be at least 1, not {args.jitter}")
 
     def started(addr: str | None) -> None:
         until = f" for {args.seconds:g} s" if args.seconds else " until Ctrl-C"

@@ -65,11 +65,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
+    from railfbg.cli import UsageError
     from railfbg.ingest import demo
 
     if not 0.01 <= args.duration <= 60:
-        raise CommandError(f"--duration must be between 0.01 and 60 s, not {args.duration}")
+        raise UsageError(f"--duration must be between 0.01 and 60 s, not {args.duration}")
     r = demo.run(args.out, duration_s=args.duration, seed=args.seed, plot=not args.no_plot)
     st = r.stats
     rate = r.samples / r.seconds / 1e6 if r.seconds > 0 else float("nan")

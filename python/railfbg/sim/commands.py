@@ -67,7 +67,7 @@ def _simulate(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
+    from railfbg.cli import CommandError, UsageError
     from railfbg.sim.sweep import Sweep, dask_submitter, run_sweep, summary
 
     try:
@@ -77,7 +77,7 @@ def _sweep(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CommandError(f"{args.sweep}: {exc}") from None
     if args.workers is not None and args.workers < 1:
-        raise CommandError(f"--workers must be >= 1, got {args.workers}")
+        raise UsageError(f"--workers must be >= 1, got {args.workers}")
     submit = None
     if args.scheduler:
         try:

@@ -140,10 +140,14 @@ class VehicleBus:
 class VehicleTrack:
     """A log read through the odometer: one row per speed frame.
 
-    ``t`` (s, the log's timestamps), ``speed_mps`` (m/s, NaN where the frame was rejected),
+    ``t`` (s, the log's timestamps plus ``offset_s``: Unix time for every format that carries an
+    absolute time, see :func:`iter_log`), ``speed_mps`` (m/s, NaN where the frame was rejected),
     ``position_m`` (m), ``status`` ("fresh" / "implausible"), ``stale`` the stretches (start, end)
     in s with no speed frame for longer than ``stale_s``, ``final`` the state after the last
     frame, ``distance_m`` the first and last distance values (m) if the log has any.
+    ``first_s``/``last_s`` (s) bound the timestamps of all its frames (None for an empty log);
+    ``absolute`` says whether they are Unix time (False for logs that count from their start,
+    such as an .asc without a ``date`` line).
     """
 
     path: str
@@ -155,16 +159,61 @@ class VehicleTrack:
     final: VehicleState
     distance_m: tuple[float, float] | None
     messages: dict[str, int]
+    first_s: float | None = None
+    last_s: float | None = None
+    absolute: bool = True
+    offset_s: float = 0.0
+
+    def require_overlap(self, start_s: float, end_s: float, what: str) -> None:
+        """:class:`VehicleError` naming both time ranges when this log does not overlap
+        ``start_s``..``end_s`` (Unix s) of ``what`` (a capture)."""
+        if self.first_s is None or self.last_s is None:
+            raise VehicleError(f"{self.path}: no CAN frames")
+        if self.last_s >= start_s and self.first_s <= end_s:
+            return
+        hint = (
+            " (the log's times count from its start: give --can-offset-s, or write it with "
+            "absolute time)"
+            if not self.absolute
+            else " (an unsynchronised logger? --can-offset-s shifts the log's times)"
+        )
+        raise VehicleError(
+            f"{self.path}: the CAN log covers {time_range(self.first_s, self.last_s)}, "
+            f"{what} covers {time_range(start_s, end_s)}: they do not overlap{hint}"
+        )
+
+
+#: Timestamps below this (s) are not Unix time of a real recording (before 1973): the log
+#: counts from its own start.
+_EPOCH_FLOOR_S = 1e8
+
+
+def time_range(a: float, b: float) -> str:
+    """``a``..``b`` (s) as text: UTC dates for Unix times, seconds otherwise."""
+    if a >= _EPOCH_FLOOR_S:
+        import datetime as dt
+
+        def iso(t: float) -> str:
+            return dt.datetime.fromtimestamp(t, dt.timezone.utc).isoformat(timespec="milliseconds")
+
+        return f"{iso(a)} .. {iso(b)} ({a:.3f} .. {b:.3f} s Unix)"
+    return f"{a:.3f} .. {b:.3f} s (from the log's start, not Unix time)"
 
 
 def iter_log(path: str | Path) -> Iterator[can.Message]:
-    """The frames of a log file (python-can ``LogReader``: .asc, .blf, .log candump, .csv,
-    .trc, ...). :class:`VehicleError` names the file, and the frame number if it breaks off."""
+    """The frames of a log file (python-can: .asc, .blf, .log candump, .csv, .trc, ...), with
+    absolute timestamps where the format carries them: .asc from its ``date`` line (python-can
+    would count from 0), .blf from its header's start time, candump .log as written (Unix
+    time). :class:`VehicleError` names the file, and the frame number if it breaks off."""
     p = Path(path)
     if not p.is_file():
         raise VehicleError(f"{p}: no such CAN log file")
     try:
-        reader = can.LogReader(str(p))
+        reader: Any
+        if p.suffix.lower() == ".asc":
+            reader = can.ASCReader(str(p), relative_timestamp=False)
+        else:
+            reader = can.LogReader(str(p))
     except (ValueError, OSError) as exc:
         raise VehicleError(f"{p}: cannot read as a CAN log: {exc}") from None
     n = 0
@@ -177,9 +226,17 @@ def iter_log(path: str | Path) -> Iterator[can.Message]:
         raise VehicleError(f"{p}: unreadable after frame {n}: {exc}") from None
 
 
-def read_log(path: str | Path, config: VehicleConfig | None = None) -> VehicleTrack:
+def read_log(
+    path: str | Path,
+    config: VehicleConfig | None = None,
+    *,
+    offset_s: float = 0.0,
+    progress: Any = None,
+) -> VehicleTrack:
     """Read a CAN log through an :class:`Odometer`, one row per speed frame. ``messages``
-    counts frames per DBC message name (other identifiers as hex)."""
+    counts frames per DBC message name (other identifiers as hex). ``offset_s`` (s) is added
+    to every timestamp (a logger whose clock was off). ``progress`` is called with the bytes
+    read so far (approximate) and the file size."""
     odo = Odometer(config)
     codec = odo.codec
     rows_t: list[float] = []
@@ -191,8 +248,19 @@ def read_log(path: str | Path, config: VehicleConfig | None = None) -> VehicleTr
     d_first: float | None = None
     last_speed_t: float | None = None
     stale_s = odo.config.stale_s
-    for msg in iter_log(path):
-        out = odo.feed(msg)
+    first_s: float | None = None
+    last_s: float | None = None
+    size = Path(path).stat().st_size if Path(path).is_file() else 0
+    for n, msg in enumerate(iter_log(path)):
+        t = msg.timestamp + offset_s
+        if first_s is None or t < first_s:
+            first_s = t
+        if last_s is None or t > last_s:
+            last_s = t
+        if progress is not None and n % 4096 == 0:
+            # python-can readers do not say where they are; ~40 bytes a frame in every format
+            progress(min(size, n * 40), size)
+        out = odo.feed(msg, t)
         if out is None:
             name = f"0x{msg.arbitration_id:X}"
         else:
@@ -216,6 +284,8 @@ def read_log(path: str | Path, config: VehicleConfig | None = None) -> VehicleTr
             rows_v.append(v if v is not None else math.nan)
             rows_p.append(x)
             status.append(st)
+    if progress is not None:
+        progress(size, size)
     final = odo.state()
     dist = None if d_first is None or final.distance_m is None else (d_first, final.distance_m)
     return VehicleTrack(
@@ -228,4 +298,8 @@ def read_log(path: str | Path, config: VehicleConfig | None = None) -> VehicleTr
         final=final,
         distance_m=dist,
         messages=messages,
+        first_s=first_s,
+        last_s=last_s,
+        absolute=first_s is None or first_s - offset_s >= _EPOCH_FLOOR_S,
+        offset_s=offset_s,
     )

@@ -317,7 +317,7 @@ class VehicleCodec:
             if not carriers:
                 raise VehicleError(
                     f"{path}: no message has a signal {sig_name!r} ({where_s}); set {where_m} "
-                    "or leave both \"auto\" to find it by SPN"
+                    'or leave both "auto" to find it by SPN'
                 )
             msg = next((m for m in carriers if sa is not None and m.frame_id & 0xFF == sa), None)
             msg = msg if msg is not None else carriers[0]
@@ -330,10 +330,10 @@ class VehicleCodec:
                 return hit[0], hit[1].name, n
         if kind == SPEED:
             raise VehicleError(
-                f"{path}: no signal for {wanted} ({where_m} and {where_s} are \"auto\": looked "
+                f'{path}: no signal for {wanted} ({where_m} and {where_s} are "auto": looked '
                 "for an SPN attribute and the standard J1939 position); name them in the config "
-                "(for example speed_message = \"CCVS1\", speed_signal = "
-                "\"WheelBasedVehicleSpeed\")"
+                '(for example speed_message = "CCVS1", speed_signal = '
+                '"WheelBasedVehicleSpeed")'
             )
         self.found[kind] = f"none (no {wanted} in the DBC)"
         return None
@@ -369,9 +369,7 @@ class VehicleCodec:
             SignalField(msg, names[0], "vehicle.motion_signal") if names[0] is not None else None
         )
         reverse = (
-            SignalField(msg, names[1], "vehicle.direction_signal")
-            if names[1] is not None
-            else None
+            SignalField(msg, names[1], "vehicle.direction_signal") if names[1] is not None else None
         )
         self._motion = (moving, reverse)
         self.found[MOTION] = f"{msg.name}." + "/".join(n for n in names if n)
@@ -468,9 +466,7 @@ class VehicleCodec:
         if f is not None:
             raw = f.raw(data)
             problem = f.problem(raw)
-            return Reading(
-                tg.kind, ts, None if problem else f.si(raw), raw, problem, source=source
-            )
+            return Reading(tg.kind, ts, None if problem else f.si(raw), raw, problem, source=source)
         out: list[Reading] = []
         for kind, f in tg.values:
             raw = f.raw(data)

@@ -8,6 +8,8 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from railfbg.vehicle.options import add_vehicle_args, vehicle_config
+
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add the vehicle subcommands to the ``railfbg`` parser."""
@@ -20,11 +22,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
             "rejected frames. Signal names and limits come from the DBC and the options."
         ),
     )
-    p.add_argument("log", type=Path)
-    p.add_argument("--dbc", type=Path, default=None, help="DBC file (default: the packaged J1939)")
-    p.add_argument("--speed", default=None, metavar="MSG.SIGNAL", help="speed signal")
-    p.add_argument("--distance", default=None, metavar="MSG.SIGNAL", help='or "none"')
-    p.add_argument("--stale-s", type=float, default=None, help="stale after this gap (s)")
+    p.add_argument("log", type=Path, help="CAN log (.asc, .blf, candump .log, ...)")
+    add_vehicle_args(p, log=True, old_names=True)
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.add_argument("--plot", type=Path, default=None, help="also write a PNG of speed and position")
     p.set_defaults(handler=_info)
@@ -34,36 +33,39 @@ def _info(args: argparse.Namespace) -> int:
     import numpy as np
 
     from railfbg.cli import CommandError
-    from railfbg.vehicle import VehicleConfig, VehicleError, read_log
+    from railfbg.progress import bar
+    from railfbg.vehicle import VehicleCodec, VehicleError, read_log
+    from railfbg.vehicle.bus import time_range
 
-    cfg: dict[str, Any] = {}
-    if args.dbc is not None:
-        cfg["dbc"] = str(args.dbc)
-    for opt, msg_key, sig_key in (
-        ("speed", "speed_message", "speed_signal"),
-        ("distance", "distance_message", "distance_signal"),
-    ):
-        value = getattr(args, opt)
-        if value is None:
-            continue
-        if value.lower() == "none" and opt == "distance":
-            cfg[msg_key] = "none"
-            continue
-        msg, dot, sig = value.partition(".")
-        if not dot or not msg or not sig:
-            raise CommandError(f"--{opt} must be MESSAGE.SIGNAL, got {value!r}")
-        cfg[msg_key], cfg[sig_key] = msg, sig
-    if args.stale_s is not None:
-        cfg["stale_s"] = args.stale_s
     try:
-        track = read_log(args.log, VehicleConfig.from_dict(cfg))
+        cfg = vehicle_config(args)
+        codec = VehicleCodec(cfg)
+        show = bar(100, "% of the log")
+        track = read_log(
+            args.log,
+            cfg,
+            offset_s=args.can_offset_s,
+            progress=lambda done, total: show(100 * done // max(total, 1)),
+        )
     except VehicleError as exc:
         raise CommandError(str(exc)) from None
     ok = track.speed_mps[np.isfinite(track.speed_mps)]
     final = track.final
     info: dict[str, Any] = {
         "path": str(args.log),
+        "dbc": str(cfg.dbc_path),
+        "signals": dict(codec.found),
+        "warnings": list(codec.warnings),
         "messages": dict(sorted(track.messages.items(), key=lambda kv: -kv[1])),
+        "time": None
+        if track.first_s is None or track.last_s is None
+        else {
+            "first_s": track.first_s,
+            "last_s": track.last_s,
+            "absolute": track.absolute,
+            "offset_s": track.offset_s,
+            "text": time_range(track.first_s, track.last_s),
+        },
         "speed_frames": len(track.t),
         "start_s": float(track.t[0]) if len(track.t) else None,
         "duration_s": float(track.t[-1] - track.t[0]) if len(track.t) > 1 else 0.0,
@@ -123,6 +125,13 @@ def _plot(track: Any, path: Path) -> None:
 
 def _print_text(info: dict[str, Any]) -> None:
     print(f"log          {info['path']}")
+    print(f"dbc          {info['dbc']}")
+    for kind, where in info["signals"].items():
+        print(f"{kind:<12} {where}")
+    for w in info["warnings"]:
+        print(f"warning      {w}")
+    if info["time"] is not None:
+        print(f"time         {info['time']['text']}")
     msgs = ", ".join(f"{k} {v}" for k, v in list(info["messages"].items())[:8])
     print(f"messages     {msgs}")
     sp = info["speed_mps"]
@@ -161,6 +170,16 @@ def _print_text(info: dict[str, Any]) -> None:
     )
     if c["ignored"]:
         print(f"ignored      {c['ignored']} frames of other identifiers")
+    for kind, by in c["senders"].items():
+        chosen = c["chosen_senders"].get(kind)
+        parts = [
+            f"{sa}{' (used)' if sa == chosen or sa == '-' else ''}: {n['frames']} frames, "
+            f"{n['valid']} valid"
+            for sa, n in by.items()
+        ]
+        print(f"senders      {kind}: " + "; ".join(parts))
+    if c["sender_switches"]:
+        print(f"switches     {c['sender_switches']} (a silent sender replaced)")
     if c["last_problem"]:
         print(f"last problem {c['last_problem']}")
     if info.get("plot"):

@@ -184,6 +184,40 @@ class VehicleConfig:
             raise
 
 
+def load_vehicle_table(path: str | Path) -> VehicleConfig:
+    """The ``[vehicle_can]`` table of a TOML file (an edge config, or a file holding that table
+    only), with a relative ``dbc`` taken from the file's folder. :class:`VehicleError` names
+    the file and the field."""
+    import sys
+
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover
+        import tomli as tomllib
+
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise VehicleError(f"{p}: no such vehicle config file") from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise VehicleError(f"{p}: not readable TOML ({exc})") from None
+    table = data.get("vehicle_can")
+    if table is None:
+        raise VehicleError(f"{p}: no [vehicle_can] table")
+    return VehicleConfig.from_dict(resolve_dbc(table, p.parent), where=f"{p}: vehicle_can")
+
+
+def resolve_dbc(table: Any, base: Path) -> Any:
+    """``table`` with a relative ``dbc`` path made relative to ``base`` (a config file's
+    folder), as every path of the edge config is."""
+    if isinstance(table, dict) and isinstance(table.get("dbc"), str) and table["dbc"]:
+        q = Path(table["dbc"]).expanduser()
+        if not q.is_absolute():
+            return {**table, "dbc": str(base / q)}
+    return table
+
+
 def _text(name: str, value: object) -> None:
     if not isinstance(value, str) or not value.strip():
         raise VehicleError(f"vehicle.{name} must be a non-empty string, got {value!r}")

@@ -112,7 +112,9 @@ def _load(path: str, mtime_ns: int, size: int) -> LoadedDbc:
         try:
             db = cantools.database.load_string(text, database_format="dbc", strict=True)
             return LoadedDbc(db, tuple(warnings))
-        except Exception as exc:  # cantools raises its own ParseError/UnsupportedDatabaseFormatError
+        except (
+            Exception
+        ) as exc:  # cantools raises its own ParseError/UnsupportedDatabaseFormatError
             reason = str(exc)
         unused = _UNUSED_VAL.findall(reason) if "unused VAL_" in reason else []
         if unused:
