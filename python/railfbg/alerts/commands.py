@@ -14,12 +14,23 @@ from typing import Any
 
 
 def add_link_args(p: argparse.ArgumentParser, default_mode: str = "peer") -> None:
-    """zenoh session options shared by the commands (passed through to zenoh's config)."""
-    g = p.add_argument_group("zenoh")
-    g.add_argument("--mode", choices=("peer", "client", "router"), default=default_mode)
-    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
-    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    """zenoh session options shared by the commands (passed through to zenoh's config). With
+    ``--zenoh-config`` the file is the base and only the options given override it."""
+    g = p.add_argument_group(
+        "zenoh",
+        "A --zenoh-config file is the base; the options below override only what they name. "
+        "RUST_LOG=info (or debug) shows zenoh's own log.",
+    )
+    g.add_argument(
+        "--mode",
+        choices=("peer", "client", "router"),
+        default=None,
+        help=f"default: the config file's, else {default_mode}",
+    )
+    g.add_argument("--listen", action="append", default=None, metavar="ENDPOINT")
+    g.add_argument("--connect", action="append", default=None, metavar="ENDPOINT")
     g.add_argument("--zenoh-config", metavar="FILE", help="a zenoh JSON5 config file")
+    p.set_defaults(zenoh_default_mode=default_mode)
     g.add_argument("--user", help="zenoh user/password authentication: user")
     g.add_argument("--password", help="zenoh user/password authentication: password")
     g.add_argument(
@@ -28,17 +39,26 @@ def add_link_args(p: argparse.ArgumentParser, default_mode: str = "peer") -> Non
     g.add_argument("--tls-root-ca", metavar="FILE")
     g.add_argument("--tls-cert", metavar="FILE")
     g.add_argument("--tls-key", metavar="FILE")
-    g.add_argument("--multicast-scouting", action="store_true", help="find peers by multicast")
+    g.add_argument(
+        "--multicast-scouting",
+        action="store_const",
+        const=True,
+        default=None,
+        help="find peers by multicast (default: the config file's, else off)",
+    )
 
 
 def link_from_args(args: argparse.Namespace) -> Any:
     """Build a LinkConfig from :func:`add_link_args` options."""
     from railfbg.alerts.link import LinkConfig
 
+    mode = args.mode
+    if mode is None and args.zenoh_config is None:
+        mode = args.zenoh_default_mode
     return LinkConfig(
-        mode=args.mode,
-        connect=list(args.connect),
-        listen=list(args.listen),
+        mode=mode,
+        connect=list(args.connect) if args.connect else None,
+        listen=list(args.listen) if args.listen else None,
         config_file=args.zenoh_config,
         user=args.user,
         password=args.password,
@@ -135,8 +155,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
             collector.close()
             raise
     print(
-        f"railfbg collect: {args.name} ready, db {args.db}, listen {args.listen or '-'}, "
-        f"connect {args.connect or '-'}, signed {'yes' if keys else 'no'}",
+        f"railfbg collect: {args.name} ready, db {args.db}, {link.describe()}, "
+        f"signed {'yes' if keys else 'no'}",
         file=sys.stderr,
         flush=True,
     )
@@ -175,8 +195,8 @@ def _remote(args: argparse.Namespace, prefix: str) -> list[dict[str, Any]]:
 
     from railfbg.cli import CommandError, UsageError
 
-    if not args.connect:
-        raise UsageError("give --db FILE or --connect ENDPOINT")
+    if not (args.connect or args.zenoh_config):
+        raise UsageError("give --db FILE, --connect ENDPOINT or --zenoh-config FILE")
     params = {
         k: str(v)
         for k, v in (

@@ -297,7 +297,7 @@ class Publisher:
         while not self._stop.is_set():
             now = time.monotonic()
             if self._session is None and now >= next_open and not self._try_open():
-                next_open = now + self.config.link.retry_max_ms / 1000
+                next_open = now + self.config.link.retry_max_s
                 self._wake.wait(tick)
                 self._wake.clear()
                 continue
