@@ -99,6 +99,9 @@ def test_config_errors_name_the_field(
 
 
 def test_run_check_validates_the_config(tmp_path: Path) -> None:
+    # --check loads the calibration (tests/test_edge_check.py: every other part)
+    cal = Path(__file__).resolve().parents[1] / "fixtures" / "ingest-calibration.json"
+    (tmp_path / "cal.json").write_text(cal.read_text())
     r = _cli("run", _toml(tmp_path, GOOD), "--check")
     assert r.returncode == 0 and "ok" in r.stdout
     r = _cli("run", _toml(tmp_path, GOOD.replace("fixed_mps = 20.0", "fixed_mps = -1")), "--check")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +26,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         ),
     )
     r.add_argument("config", type=Path, help="edge config (.toml)")
-    r.add_argument("--check", action="store_true", help="validate the config and exit")
+    r.add_argument(
+        "--check",
+        action="store_true",
+        help="load and validate everything run would use (calibration, model, source, "
+        "secret, DBC and messages, zenoh config), name each problem, and exit",
+    )
     r.set_defaults(handler=_run)
 
     rp = sub.add_parser(
@@ -76,13 +82,26 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def _run(args: argparse.Namespace) -> int:
     from railfbg.cli import CommandError
     from railfbg.edge.config import ConfigError, EdgeConfig
-    from railfbg.edge.runtime import Runtime
 
     try:
         cfg = EdgeConfig.load(args.config)
-        if args.check:
-            print(f"{args.config}: ok")
-            return 0
+    except (ConfigError, ValueError, OSError) as exc:
+        raise CommandError(str(exc)) from None
+    if args.check:
+        from railfbg.edge.check import check
+
+        rep = check(cfg)
+        for note in rep.notes:
+            print(f"  {note}")
+        if not rep.ok:
+            for problem in rep.problems:
+                print(problem, file=sys.stderr)
+            raise CommandError(f"{args.config}: {len(rep.problems)} problem(s), see above")
+        print(f"{args.config}: ok")
+        return 0
+    from railfbg.edge.runtime import Runtime
+
+    try:
         rt = Runtime(cfg)
         rt.install_signals()
         rt.start()

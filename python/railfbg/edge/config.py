@@ -48,7 +48,7 @@ from pathlib import Path
 from typing import Any
 
 from railfbg.alerts.link import LinkConfig
-from railfbg.vehicle.config import VehicleConfig, VehicleError
+from railfbg.vehicle.config import VehicleConfig, VehicleError, resolve_dbc
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -163,6 +163,12 @@ class EdgeConfig:
         src = ri["source"]
         if not isinstance(src, str) or not src:
             raise fail("interrogator.source", "must be udp://host:port or a capture path")
+        scheme, sep, _ = src.partition("://")
+        if sep and scheme != "udp":
+            raise fail(
+                "interrogator.source",
+                f"{src!r}: unknown scheme {scheme!r} (udp://host:port or a capture path)",
+            )
         if not src.startswith("udp://"):
             ri["source"] = str(path("interrogator.source", src))
         if ri.get("pace", "recorded") not in ("recorded", "max"):
@@ -194,7 +200,9 @@ class EdgeConfig:
         raw_bus = data.get("vehicle_can")
         if raw_bus is not None:
             try:
-                bus = VehicleConfig.from_dict(raw_bus, where=f"{where}: vehicle_can")
+                bus = VehicleConfig.from_dict(
+                    resolve_dbc(raw_bus, root), where=f"{where}: vehicle_can"
+                )
             except VehicleError as exc:
                 raise ConfigError(str(exc)) from None
         fixed = None
@@ -224,6 +232,9 @@ class EdgeConfig:
             bad = sorted(set(link) - known)
             if bad:
                 raise fail(f"alerts.link.{bad[0]}", f"unknown field (known: {sorted(known)})")
+            if isinstance(link.get("config_file"), str):
+                cf = path("alerts.link.config_file", link["config_file"])
+                link = {**link, "config_file": str(cf)}
             try:
                 ra["link"] = LinkConfig(**link)
                 ra["link"].to_zenoh()
