@@ -19,7 +19,6 @@ from alerts_helpers.harness import (
     stored_ids,
     wait_until,
 )
-
 from railfbg.alerts import LinkConfig, Publisher, PublisherConfig
 
 
@@ -88,8 +87,16 @@ def test_cars_and_a_collector_as_clients_from_their_config_files(tmp_path: Path)
     wayside = _client_file(tmp_path, "wayside", endpoint(rport), "wayside", "w-pass")
     # Proc sets RUST_LOG=error for its children; env(1) puts the user's setting back.
     collector = Proc(
-        ["env", "RUST_LOG=info", *RAILFBG, "collect", "--db", str(db)]
-        + ["--zenoh-config", str(wayside)],
+        [
+            "env",
+            "RUST_LOG=info",
+            *RAILFBG,
+            "collect",
+            "--db",
+            str(db),
+            "--zenoh-config",
+            str(wayside),
+        ],
         "collector",
     )
     pubs: list[Publisher] = []

@@ -56,7 +56,7 @@ class LinkConfig:
     def to_zenoh(self) -> zenoh.Config:
         """Build the zenoh.Config: the file (if any), then the fields that are set; ValueError
         names the file or the setting zenoh refused."""
-        zenoh.try_init_log_from_env()  # RUST_LOG, as every zenoh program reads it
+        zenoh.try_init_log_from_env()  # type: ignore[no-untyped-call]  # RUST_LOG, as zenoh reads it
         if self.config_file:
             try:
                 cfg: zenoh.Config = zenoh.Config.from_file(self.config_file)

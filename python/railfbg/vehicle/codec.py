@@ -319,8 +319,8 @@ class VehicleCodec:
                     f"{path}: no message has a signal {sig_name!r} ({where_s}); set {where_m} "
                     'or leave both "auto" to find it by SPN'
                 )
-            msg = next((m for m in carriers if sa is not None and m.frame_id & 0xFF == sa), None)
-            msg = msg if msg is not None else carriers[0]
+            by_sa = [m for m in carriers if sa is not None and m.frame_id & 0xFF == sa]
+            msg = (by_sa or carriers)[0]
             self.found[kind] = f"{msg.name}.{sig_name} (by signal name)"
             return msg, sig_name, spn_of(_signal(msg, sig_name))
         for n in spns:
