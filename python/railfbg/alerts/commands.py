@@ -115,8 +115,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--from-m", type=float, help="odometer at or beyond (m)")
     p.add_argument("--to-m", type=float, help="odometer at or before (m)")
     p.add_argument("--limit", type=int, default=10_000)
-    p.add_argument("--radius-m", type=float, default=5.0, help="site grouping distance (m)")
-    p.add_argument("--timeout", type=float, default=5.0, help="zenoh query timeout (s)")
+    p.add_argument("--site-radius-m", type=float, default=5.0, help="site grouping distance (m)")
+    p.add_argument("--radius-m", type=float, dest="site_radius_m", help=argparse.SUPPRESS)
+    p.add_argument("--timeout-s", type=float, default=5.0, help="zenoh query timeout (s)")
+    p.add_argument("--timeout", type=float, dest="timeout_s", help=argparse.SUPPRESS)
     add_link_args(p, default_mode="client")
     p.set_defaults(handler=cmd_alerts)
 
@@ -221,7 +223,7 @@ def _remote(args: argparse.Namespace, prefix: str) -> list[dict[str, Any]]:
         raise CommandError(f"zenoh: {exc}") from None
     out: list[dict[str, Any]] = []
     try:
-        for reply in session.get(selector, timeout=args.timeout):
+        for reply in session.get(selector, timeout=args.timeout_s):
             if reply.ok is not None:
                 out.append(json.loads(reply.ok.payload.to_bytes()))
             elif reply.err is not None:
@@ -280,7 +282,7 @@ def cmd_alerts(args: argparse.Namespace) -> int:
         # Sites from the alerts that stand (a concluded early alert is replaced by its
         # conclusion, a withdrawn one adds nothing), as the collector builds them.
         standing = store.query(dataclasses.replace(flt, current=True)) if args.sites else []
-        sites = [asdict(s) for s in group_sites(standing, radius_m=args.radius_m)]
+        sites = [asdict(s) for s in group_sites(standing, radius_m=args.site_radius_m)]
         store.close()
     elif args.sites:
         sites = _remote(args, "railfbg/sites")

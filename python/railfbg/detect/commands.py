@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +41,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     t.add_argument(
         "--k", type=float, default=None, help="multiple of sigma (default sqrt(2 ln fs))"
     )
-    t.add_argument("--edges", type=str, default=None, help="band edges in m/s, e.g. 0,10,20,30,150")
+    t.add_argument(
+        "--edges-mps", type=str, default=None, help="band edges in m/s, e.g. 0,10,20,30,150"
+    )
+    t.add_argument("--edges", dest="edges_mps", help=argparse.SUPPRESS)
     t.set_defaults(handler=_calibrate)
 
     tr = sub.add_parser(
@@ -131,11 +135,20 @@ def _calibrate(args: argparse.Namespace) -> int:
     from railfbg.cli import CommandError
     from railfbg.detect.thresholds import DEFAULT_EDGES, calibrate
     from railfbg.detect.training import default_features
+    from railfbg.progress import bar
 
-    edges = _floats(args.edges, "--edges") if args.edges else list(DEFAULT_EDGES)
+    edges = _floats(args.edges_mps, "--edges-mps") if args.edges_mps else list(DEFAULT_EDGES)
+    passes = _passes(args.corpus)
+    show = bar(len(passes))
+
+    def counted() -> Iterator[Any]:
+        for i, p in enumerate(passes, 1):
+            yield p
+            show(i)
+
     try:
         bands, report = calibrate(
-            _passes(args.corpus), default_features(), edges=edges, k=args.k, snr=args.snr
+            counted(), default_features(), edges=edges, k=args.k, snr=args.snr
         )
     except ValueError as exc:
         raise CommandError(str(exc)) from None

@@ -72,8 +72,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         ),
     )
     d.add_argument("-o", "--output", type=Path, default=Path("out/demo"), help="folder")
-    d.add_argument("--speed", type=float, default=25.0, help="train speed, m/s (default 25)")
-    d.add_argument("--length", type=float, default=2000.0, help="trip length, m (default 2000)")
+    d.add_argument("--speed-mps", type=float, default=25.0, help="train speed, m/s (default 25)")
+    d.add_argument("--speed", type=float, dest="speed_mps", help=argparse.SUPPRESS)
+    d.add_argument("--length-m", type=float, default=2000.0, help="trip length, m (default 2000)")
+    d.add_argument("--length", type=float, dest="length_m", help=argparse.SUPPRESS)
     d.add_argument("--loss", type=float, default=0.0, help="datagram loss probability")
     d.add_argument("--seed", type=int, default=7)
     d.set_defaults(handler=_demo)
@@ -158,13 +160,24 @@ def _replay(args: argparse.Namespace) -> int:
     import io
     import time
 
+    from railfbg.progress import bar
+
     try:
         rt = Runtime(cfg, log=JsonLog(io.StringIO()), odometry=odometry)
+        total_s = _capture_seconds(args.capture)
         t0 = time.perf_counter()
         rt.start()
     except (ValueError, OSError) as exc:
         raise CommandError(str(exc)) from None
-    rep = rt.run()
+    show = bar(100, "% of the capture")
+    done = [0]
+
+    def progress(block: Any, _found: Any) -> None:
+        done[0] += block.n
+        show(min(99, int(100 * done[0] / rt.pipeline.fs / max(total_s, 1e-9))))
+
+    rep = rt.run(on_block=progress)
+    show(100)
     wall = time.perf_counter() - t0
     samples = sum(s["samples"] for s in rep.sides.values()) / max(len(rep.sides), 1)
     signal_s = samples / rt.pipeline.fs
@@ -229,10 +242,19 @@ def _demo(args: argparse.Namespace) -> int:
 
     try:
         return run_demo(
-            args.output, speed=args.speed, length=args.length, loss=args.loss, seed=args.seed
+            args.output, speed=args.speed_mps, length=args.length_m, loss=args.loss, seed=args.seed
         )
     except DemoError as exc:
         raise CommandError(str(exc)) from None
+
+
+def _capture_seconds(path: Path) -> float:
+    """About how many seconds of signal a capture holds (from its size: for progress only)."""
+    from railfbg.ingest.capture import CaptureReader
+
+    layout = CaptureReader(path, max_samples=1).layout or {}
+    per_s = 2 * int(layout.get("n_channels", 1)) * int(layout.get("sample_rate_hz", 1))
+    return path.stat().st_size / max(per_s, 1)
 
 
 def capture_span(path: Path) -> tuple[float, float]:

@@ -70,8 +70,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         ),
     )
     p.add_argument("source", help="udp://HOST:PORT to listen on, e.g. udp://0.0.0.0:5600")
-    p.add_argument("-o", "--out", type=Path, required=True, help="capture file to write (.rfbg)")
-    p.add_argument("--seconds", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("-o", "--output", type=Path, required=True, help="capture file to write (.rfbg)")
+    p.add_argument("--out", type=Path, dest="output", help=argparse.SUPPRESS)
+    p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--seconds", type=float, dest="duration_s", help=argparse.SUPPRESS)
     p.add_argument(
         "--jitter", type=int, default=16, help="datagrams held to restore order (default 16)"
     )
@@ -81,25 +83,25 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def _record(args: argparse.Namespace) -> int:
     from railfbg.cli import CommandError, UsageError
 
-    if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
-        raise UsageError(f"--seconds must be a positive number, not {args.seconds}")
+    if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
+        raise UsageError(f"--duration-s must be a positive number, not {args.duration_s}")
     if not str(args.source).startswith("udp://"):
         raise CommandError(f"source must be udp://HOST:PORT, not {args.source!r}")
     if args.jitter < 1:
         raise UsageError(f"--jitter must be at least 1, not {args.jitter}")
 
     def started(addr: str | None) -> None:
-        until = f" for {args.seconds:g} s" if args.seconds else " until Ctrl-C"
-        print(f"recording udp://{addr} -> {args.out}{until}", flush=True)
+        until = f" for {args.duration_s:g} s" if args.duration_s else " until Ctrl-C"
+        print(f"recording udp://{addr} -> {args.output}{until}", flush=True)
 
     try:
-        r = record(args.source, args.out, args.seconds, args.jitter, on_start=started)
+        r = record(args.source, args.output, args.duration_s, args.jitter, on_start=started)
     except (OSError, ValueError, _core.EngineError) as exc:
         raise CommandError(str(exc)) from None
     c = r.counters
-    size = args.out.stat().st_size if args.out.exists() else 0
+    size = args.output.stat().st_size if args.output.exists() else 0
     bad = ", ".join(f"{k} {v}" for k, v in c["malformed"].items() if v) or "none"
-    print(f"wrote        {args.out} ({size / 1e6:.1f} MB, {c['frames_written']} frames)")
+    print(f"wrote        {args.output} ({size / 1e6:.1f} MB, {c['frames_written']} frames)")
     print(
         f"received     {c['datagrams']} datagrams, {c['bytes'] / 1e6:.1f} MB in {r.seconds:.1f} s"
     )

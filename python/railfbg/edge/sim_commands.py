@@ -27,13 +27,15 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("trip", type=Path, nargs="?", help="trip file (.toml or .json)")
     p.add_argument("--to", default="udp://127.0.0.1:5600", help="destination udp://host:port")
     p.add_argument("--can", default=None, help="CAN bus interface:channel, e.g. virtual:vcan0")
-    p.add_argument("--can-rate", type=float, default=20.0, help="speed frames per second")
+    p.add_argument("--can-rate-hz", type=float, default=20.0, help="speed frames per second (Hz)")
+    p.add_argument("--can-rate", type=float, dest="can_rate_hz", help=argparse.SUPPRESS)
     p.add_argument("--loss", type=float, default=0.0, help="probability a datagram is lost")
     p.add_argument("--reorder", type=float, default=0.0, help="probability one is held back")
     p.add_argument("--duplicate", type=float, default=0.0, help="probability one is sent twice")
     p.add_argument("--fault-seed", type=int, default=None, help="default: the trip's seed")
     p.add_argument("--samples-per-datagram", type=int, default=250)
-    p.add_argument("--length", type=float, default=None, help="override the trip length (m)")
+    p.add_argument("--length-m", type=float, default=None, help="override the trip length (m)")
+    p.add_argument("--length", type=float, dest="length_m", help=argparse.SUPPRESS)
     p.add_argument("--calibration-out", type=Path, default=None, help="write calibration JSON")
     p.add_argument("--truth-out", type=Path, default=None, help="write the truth JSON")
     p.add_argument("--report-out", type=Path, default=None, help="write the play report JSON")
@@ -48,8 +50,8 @@ def _run(args: argparse.Namespace) -> int:
 
     try:
         trip = Trip.load(args.trip) if args.trip else Trip()
-        if args.length is not None:
-            trip = trip.with_(length=args.length)
+        if args.length_m is not None:
+            trip = trip.with_(length=args.length_m)
             trip.validate()
     except ValueError as exc:
         raise CommandError(str(exc)) from exc
@@ -71,7 +73,7 @@ def _run(args: argparse.Namespace) -> int:
             trip,
             args.to,
             can=args.can,
-            can_rate_hz=args.can_rate,
+            can_rate_hz=args.can_rate_hz,
             loss=args.loss,
             reorder=args.reorder,
             duplicate=args.duplicate,

@@ -22,8 +22,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
             "it back, convert counts to acceleration and compare with what was applied."
         ),
     )
-    p.add_argument("--out", type=Path, default=Path("out"), help="output folder (default: out)")
-    p.add_argument("--duration", type=float, default=0.5, help="seconds of signal (default 0.5)")
+    p.add_argument(
+        "-o", "--output", type=Path, default=Path("out"), help="output folder (default: out)"
+    )
+    p.add_argument("--out", type=Path, dest="output", help=argparse.SUPPRESS)
+    p.add_argument("--duration-s", type=float, default=0.5, help="seconds of signal (default 0.5)")
+    p.add_argument("--duration", type=float, dest="duration_s", help=argparse.SUPPRESS)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-plot", action="store_true", help="skip the PNG")
     p.set_defaults(handler=_demo)
@@ -53,14 +57,16 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     g.add_argument("--grating", required=True, help="grating name, e.g. s0-z")
     g.add_argument("--sweep", type=Path, required=True)
     g.add_argument("--degree", type=int, default=3)
-    g.add_argument("--out", type=Path, required=True)
+    g.add_argument("-o", "--output", type=Path, required=True, help="calibration to write")
+    g.add_argument("--out", type=Path, dest="output", help=argparse.SUPPRESS)
     g.set_defaults(handler=_calibrate_grating)
     s = csub.add_parser("sensitivity", help="fit one set's 3x3 sensitivity matrix")
     s.add_argument("--calibration", type=Path, required=True)
     s.add_argument("--set", type=int, required=True, dest="set_id")
     s.add_argument("--capture", type=Path, required=True)
     s.add_argument("--reference", type=Path, required=True)
-    s.add_argument("--out", type=Path, required=True)
+    s.add_argument("-o", "--output", type=Path, required=True, help="calibration to write")
+    s.add_argument("--out", type=Path, dest="output", help=argparse.SUPPRESS)
     s.set_defaults(handler=_calibrate_sensitivity)
 
 
@@ -68,9 +74,9 @@ def _demo(args: argparse.Namespace) -> int:
     from railfbg.cli import UsageError
     from railfbg.ingest import demo
 
-    if not 0.01 <= args.duration <= 60:
-        raise UsageError(f"--duration must be between 0.01 and 60 s, not {args.duration}")
-    r = demo.run(args.out, duration_s=args.duration, seed=args.seed, plot=not args.no_plot)
+    if not 0.01 <= args.duration_s <= 60:
+        raise UsageError(f"--duration-s must be between 0.01 and 60 s, not {args.duration_s}")
+    r = demo.run(args.output, duration_s=args.duration_s, seed=args.seed, plot=not args.no_plot)
     st = r.stats
     rate = r.samples / r.seconds / 1e6 if r.seconds > 0 else float("nan")
     print(f"capture      {r.capture} ({r.capture.stat().st_size / 1e6:.1f} MB)")
@@ -177,12 +183,12 @@ def _calibrate_grating(args: argparse.Namespace) -> int:
         raise CommandError(f"{args.sweep}: {exc}") from None
     g.poly_nm = [float(c) for c in coef]
     g.ratio_range = (float(r_min), float(r_max))
-    cal.save(args.out)
+    cal.save(args.output)
     print(
         f"{g.name}: {len(r)} points, rms residual {rms * 1e3:.4f} pm, "
         f"r in [{r_min:.3f}, {r_max:.3f}], coefficients {np.array2string(coef, precision=6)}"
     )
-    print(f"wrote {args.out}")
+    print(f"wrote {args.output}")
     return 0
 
 
@@ -213,11 +219,11 @@ def _calibrate_sensitivity(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CommandError(f"{args.capture}: {exc}") from None
     cal.sets[idx[0]].sensitivity = s.tolist()
-    cal.save(args.out)
+    cal.save(args.output)
     print(
         f"set {args.set_id}: {int(ok.sum())} samples, rms residual "
         f"{np.array2string(rms, precision=4)} microstrain"
     )
     print(np.array2string(s, precision=5))
-    print(f"wrote {args.out}")
+    print(f"wrote {args.output}")
     return 0
