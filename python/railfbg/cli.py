@@ -90,6 +90,19 @@ COMMAND_MODULES: tuple[str, ...] = tuple(dict.fromkeys(m for m, _ in COMMANDS.va
 #: Optional dependencies and the extra that installs them (``pip install railfbg[sim]``).
 EXTRAS = {"numba": "sim", "matplotlib": "plots", "distributed": "dask", "dask": "dask"}
 
+#: Commands that need an optional dependency whatever their options (checked before they
+#: start, with find_spec: nothing is imported). The simulator runs without numba, but a
+#: hundred times slower: better to say so than to crawl. Plots import matplotlib when asked
+#: for, and a missing one is reported the same way (see :func:`_missing`).
+NEEDS: dict[str, tuple[str, ...]] = {
+    "simulate": ("numba",),
+    "sweep": ("numba",),
+    "corpus": ("numba",),
+    "demo": ("numba", "matplotlib"),
+    "interrogator-sim": ("numba",),
+    "evaluate": ("matplotlib",),
+}
+
 log = logging.getLogger("railfbg")
 
 
@@ -181,10 +194,22 @@ def _setup_logging(verbose: int, quiet: bool) -> None:
     logging.basicConfig(level=level, format="railfbg: %(levelname)s: %(message)s")
 
 
+def _find(module: str) -> object:
+    import importlib.util
+
+    try:
+        return importlib.util.find_spec(module)
+    except (ImportError, ValueError):
+        return None
+
+
 def _missing(exc: ImportError) -> str | None:
     """One line for an import a command needs but the install lacks, None if it is not one."""
     name = (getattr(exc, "name", None) or "").split(".")[0]
-    if getattr(exc, "name", None) == "railfbg._core" or "railfbg._core" in str(exc):
+    text = str(exc)
+    # "No module named 'railfbg._core'", or from `from railfbg import _core`: "cannot import
+    # name '_core' from 'railfbg'"
+    if getattr(exc, "name", None) == "railfbg._core" or ("_core" in text and "railfbg" in text):
         return (
             "the compiled core (railfbg._core) is missing: install a railfbg wheel, or build "
             "it in a source tree with tools/setup (maturin develop --release)"
@@ -208,6 +233,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"railfbg: {line}", file=sys.stderr)
         return 1
     _setup_logging(args.verbose, args.quiet)
+    for module in NEEDS.get(args.command, ()):
+        if _find(module) is None:
+            print(
+                f"railfbg {args.command}: this command needs {module}: "
+                f"pip install railfbg[{EXTRAS[module]}]",
+                file=sys.stderr,
+            )
+            return 1
     try:
         result: int | None = args.handler(args)
     except CommandError as exc:
