@@ -233,6 +233,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"railfbg: {line}", file=sys.stderr)
         return 1
     _setup_logging(args.verbose, args.quiet)
+    if getattr(args, "required_output", False) and getattr(args, "output", None) is None:
+        # -o/--output with its hidden old spelling --out: argparse cannot require either one
+        print(f"railfbg {args.command}: -o/--output is required", file=sys.stderr)
+        return 2
     for module in NEEDS.get(args.command, ()):
         if _find(module) is None:
             print(

@@ -70,7 +70,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         ),
     )
     p.add_argument("source", help="udp://HOST:PORT to listen on, e.g. udp://0.0.0.0:5600")
-    p.add_argument("-o", "--output", type=Path, required=True, help="capture file to write (.rfbg)")
+    p.add_argument("-o", "--output", type=Path, help="capture file to write (.rfbg; required)")
+    p.set_defaults(required_output=True)
     p.add_argument("--out", type=Path, dest="output", help=argparse.SUPPRESS)
     p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--seconds", type=float, dest="duration_s", help=argparse.SUPPRESS)
