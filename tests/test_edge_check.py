@@ -80,7 +80,7 @@ def test_every_problem_is_named(parts: Path, capsys: pytest.CaptureFixture[str])
     assert "interrogator.source:" in text and "gone.rfbg" in text
     assert "alerts.outbox: folder" in text and "nodir does not exist" in text
     assert "alerts.secret_file:" in text and "lost.key" in text
-    assert "vehicle_can:" in text and "no message 'CCVS1' (vehicle.speed_message)" in text
+    assert "vehicle_can:" in text and "no message 'CCVS1' (vehicle_can.speed_message)" in text
     assert err[-1] == f"railfbg run: {where}: 6 problem(s), see above"
 
 

@@ -217,17 +217,17 @@ def test_config_from_dict_names_the_field() -> None:
     )
     assert cfg.stale_s == 1.0 and cfg.distance_message is None
     assert VehicleConfig.from_dict(cfg.to_dict()) == cfg
-    with pytest.raises(VehicleError, match=r"vehicle: unknown field\(s\) \['stale'\]"):
+    with pytest.raises(VehicleError, match=r"vehicle_can: unknown field\(s\) \['stale'\]"):
         VehicleConfig.from_dict({"stale": 1.0})
-    with pytest.raises(VehicleError, match=r"vehicle\.stale_s must be a number"):
+    with pytest.raises(VehicleError, match=r"vehicle_can\.stale_s must be a number"):
         VehicleConfig.from_dict({"stale_s": "fast"})
-    with pytest.raises(VehicleError, match=r"edge\.vehicle\.max_accel_mps2"):
-        VehicleConfig.from_dict({"max_accel_mps2": -3}, where="edge.vehicle")
-    with pytest.raises(VehicleError, match=r"vehicle\.bitrate"):
+    with pytest.raises(VehicleError, match=r"edge\.vehicle_can\.max_accel_mps2"):
+        VehicleConfig.from_dict({"max_accel_mps2": -3}, where="edge.vehicle_can")
+    with pytest.raises(VehicleError, match=r"vehicle_can\.bitrate"):
         VehicleConfig(bitrate=True)  # type: ignore[arg-type]
-    with pytest.raises(VehicleError, match=r"vehicle\.source_address"):
+    with pytest.raises(VehicleError, match=r"vehicle_can\.source_address"):
         VehicleConfig(source_address=254)
-    with pytest.raises(VehicleError, match=r"vehicle\.speed_message"):
+    with pytest.raises(VehicleError, match=r"vehicle_can\.speed_message"):
         VehicleConfig.from_dict({"speed_message": ""})
     with pytest.raises(VehicleError, match="must be a table"):
         VehicleConfig.from_dict([1, 2])

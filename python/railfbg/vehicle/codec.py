@@ -246,14 +246,14 @@ class VehicleCodec:
         if speed is None:  # pragma: no cover - _resolve raises for the speed
             raise VehicleError(f"{path}: no speed signal")
         msg, name, spn = speed
-        self._add(SPEED, msg, self._field(msg, name, "vehicle.speed_signal", spn))
+        self._add(SPEED, msg, self._field(msg, name, "vehicle_can.speed_signal", spn))
         if cfg.distance_message is not None:
             dist = self._resolve(
                 DISTANCE, cfg.distance_message, cfg.distance_signal, list(cfg.distance_spns)
             )
             if dist is not None:
                 msg, name, spn = dist
-                self._add(DISTANCE, msg, self._field(msg, name, "vehicle.distance_signal", spn))
+                self._add(DISTANCE, msg, self._field(msg, name, "vehicle_can.distance_signal", spn))
         if cfg.motion_message is not None:
             self._resolve_motion()
         for table in (self._pgn, self._ext, self._std):
@@ -274,7 +274,7 @@ class VehicleCodec:
         if reader is not None and reader.message is not message:
             raise VehicleError(
                 f"{self.config.dbc_path}: messages {reader.name!r} and {message.name!r} have the "
-                f"same identifier (vehicle.{kind}_message)"
+                f"same identifier (vehicle_can.{kind}_message)"
             )
         if reader is None:
             reader = table[key] = _Reader(kind, message)
@@ -293,7 +293,7 @@ class VehicleCodec:
         """The message and signal of ``kind`` by name, or ("auto") by SPN / PGN; None when an
         optional kind (distance) is not in the DBC. VehicleError names what was looked for."""
         path = self.config.dbc_path
-        where_m, where_s = f"vehicle.{kind}_message", f"vehicle.{kind}_signal"
+        where_m, where_s = f"vehicle_can.{kind}_message", f"vehicle_can.{kind}_signal"
         sa = self.config.source_for(kind)
         wanted = " or ".join(f"SPN {n} ({_param_name(n)})" for n in spns)
         if msg_name != AUTO:
@@ -354,22 +354,26 @@ class VehicleCodec:
                 continue
             if msg is None:
                 if cfg.motion_message not in (AUTO, None):
-                    msg = self._message(cfg.motion_message, "vehicle.motion_message")
+                    msg = self._message(cfg.motion_message, "vehicle_can.motion_message")
                 else:
                     hit = find_parameter(self.db, spn, cfg.source_for(MOTION))
                     msg = hit[0] if hit is not None else None
             hit = find_parameter(_OneMessage(msg), spn) if msg is not None else None
             names.append(hit[1].name if hit is not None else None)
         if msg is None and cfg.motion_message not in (AUTO, None):
-            msg = self._message(cfg.motion_message, "vehicle.motion_message")
+            msg = self._message(cfg.motion_message, "vehicle_can.motion_message")
         if msg is None or not any(names):
             self.found[MOTION] = "none (no SPN 1611/1619 in the DBC)"
             return
         moving = (
-            SignalField(msg, names[0], "vehicle.motion_signal") if names[0] is not None else None
+            SignalField(msg, names[0], "vehicle_can.motion_signal")
+            if names[0] is not None
+            else None
         )
         reverse = (
-            SignalField(msg, names[1], "vehicle.direction_signal") if names[1] is not None else None
+            SignalField(msg, names[1], "vehicle_can.direction_signal")
+            if names[1] is not None
+            else None
         )
         self._motion = (moving, reverse)
         self.found[MOTION] = f"{msg.name}." + "/".join(n for n in names if n)
@@ -571,7 +575,7 @@ class VehicleCodec:
         odometer counts; None = "not available"); ``raw`` sets the raw value instead."""
         f = self._by_kind.get(DISTANCE)
         if f is None:
-            raise VehicleError("no distance message is configured (vehicle.distance_message)")
+            raise VehicleError("no distance message is configured (vehicle_can.distance_message)")
         if raw is None:
             if distance_m is None:
                 raw = f.mask
@@ -594,7 +598,7 @@ class VehicleCodec:
         """A motion frame: ``moving`` (False = standstill) and ``reverse`` (None = not
         available)."""
         if self._motion is None:
-            raise VehicleError("no motion message is configured (vehicle.motion_message)")
+            raise VehicleError("no motion message is configured (vehicle_can.motion_message)")
         raw: dict[str, int] = {}
         for f, flag in zip(self._motion, (moving, reverse), strict=True):
             if f is not None:

@@ -109,22 +109,22 @@ class VehicleConfig:
             or not 10_000 <= self.bitrate <= 8_000_000
         ):
             raise VehicleError(
-                f"vehicle.bitrate must be an integer 10000..8000000 bit/s, got {self.bitrate!r}"
+                f"vehicle_can.bitrate must be an integer 10000..8000000 bit/s, got {self.bitrate!r}"
             )
         if not isinstance(self.bus_kwargs, dict) or not all(
             isinstance(k, str) for k in self.bus_kwargs
         ):
-            raise VehicleError(f"vehicle.bus_kwargs must be a table, got {self.bus_kwargs!r}")
+            raise VehicleError(f"vehicle_can.bus_kwargs must be a table, got {self.bus_kwargs!r}")
         for name in _SOURCES:
             sa = getattr(self, name)
             if sa is not None and (
                 isinstance(sa, bool) or not isinstance(sa, int) or not 0 <= sa <= 253
             ):
-                raise VehicleError(f"vehicle.{name} must be a J1939 address 0..253, got {sa!r}")
+                raise VehicleError(f"vehicle_can.{name} must be a J1939 address 0..253, got {sa!r}")
         _spn("speed_spn", self.speed_spn)
         if not isinstance(self.distance_spns, list) or not self.distance_spns:
             raise VehicleError(
-                f"vehicle.distance_spns must be a list of SPN numbers, got {self.distance_spns!r}"
+                f"vehicle_can.distance_spns must be a list of SPN numbers, got {self.distance_spns!r}"
             )
         for spn in self.distance_spns:
             _spn("distance_spns", spn)
@@ -134,9 +134,11 @@ class VehicleConfig:
         _number("max_accel_mps2", self.max_accel_mps2, 0.01, 50.0)
         _number("history_s", self.history_s, 1.0, 3600.0)
         if self.odometry not in ODOMETRY:
-            raise VehicleError(f"vehicle.odometry must be one of {ODOMETRY}, got {self.odometry!r}")
+            raise VehicleError(
+                f"vehicle_can.odometry must be one of {ODOMETRY}, got {self.odometry!r}"
+            )
         if self.clock not in CLOCKS:
-            raise VehicleError(f"vehicle.clock must be one of {CLOCKS}, got {self.clock!r}")
+            raise VehicleError(f"vehicle_can.clock must be one of {CLOCKS}, got {self.clock!r}")
 
     def source_for(self, kind: str) -> int | None:
         """The configured J1939 source address of ``kind`` ("speed", "distance", "motion"):
@@ -159,7 +161,7 @@ class VehicleConfig:
         return out
 
     @classmethod
-    def from_dict(cls, data: Any, where: str = "vehicle") -> VehicleConfig:
+    def from_dict(cls, data: Any, where: str = "vehicle_can") -> VehicleConfig:
         """Build from a plain dict (the ``[vehicle_can]`` table); unknown keys and wrong types are a
         :class:`VehicleError` naming the field. A "none" string sets an optional name to None
         (TOML cannot write null)."""
@@ -179,8 +181,8 @@ class VehicleConfig:
         try:
             return cls(**kwargs)
         except VehicleError as exc:
-            if where != "vehicle":
-                raise VehicleError(str(exc).replace("vehicle.", f"{where}.", 1)) from None
+            if where != "vehicle_can":
+                raise VehicleError(str(exc).replace("vehicle_can.", f"{where}.", 1)) from None
             raise
 
 
@@ -220,12 +222,12 @@ def resolve_dbc(table: Any, base: Path) -> Any:
 
 def _text(name: str, value: object) -> None:
     if not isinstance(value, str) or not value.strip():
-        raise VehicleError(f"vehicle.{name} must be a non-empty string, got {value!r}")
+        raise VehicleError(f"vehicle_can.{name} must be a non-empty string, got {value!r}")
 
 
 def _spn(name: str, value: object) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 524287:
-        raise VehicleError(f"vehicle.{name} must be SPN numbers 1..524287, got {value!r}")
+        raise VehicleError(f"vehicle_can.{name} must be SPN numbers 1..524287, got {value!r}")
 
 
 def _number(name: str, value: object, lo: float, hi: float) -> None:
@@ -235,4 +237,4 @@ def _number(name: str, value: object, lo: float, hi: float) -> None:
         or not math.isfinite(value)
         or not lo <= value <= hi
     ):
-        raise VehicleError(f"vehicle.{name} must be a number {lo:g}..{hi:g}, got {value!r}")
+        raise VehicleError(f"vehicle_can.{name} must be a number {lo:g}..{hi:g}, got {value!r}")

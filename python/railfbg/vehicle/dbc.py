@@ -87,7 +87,7 @@ def load_dbc(path: Path) -> LoadedDbc:
     try:
         st = path.stat()
     except OSError:
-        raise VehicleError(f"{path}: no such DBC file (vehicle.dbc)") from None
+        raise VehicleError(f"{path}: no such DBC file (vehicle_can.dbc)") from None
     loaded = _load(str(path), st.st_mtime_ns, st.st_size)
     for w in loaded.warnings:
         log.warning("%s", w)
