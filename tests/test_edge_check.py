@@ -98,3 +98,7 @@ def test_a_missing_calibration_and_an_unknown_source_scheme(
     baddbc = GOOD.replace('"truck.dbc"', '"nowhere.dbc"')
     assert main(["run", str(_config(parts, baddbc)), "--check"]) == 1
     assert "nowhere.dbc: no such DBC file" in capsys.readouterr().err
+    # --dbc replaces the table's, as for replay and can-info
+    css = FIX / "j1939" / "css-electronics-j1939-demo.dbc"
+    assert main(["run", str(_config(parts, baddbc)), "--check", "--dbc", str(css)]) == 0
+    assert "vehicle speed: CCVS1.WheelBasedVehicleSpeed" in capsys.readouterr().out

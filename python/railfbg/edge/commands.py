@@ -26,6 +26,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         ),
     )
     r.add_argument("config", type=Path, help="edge config (.toml)")
+    r.add_argument("--dbc", type=Path, default=None, help="DBC file, replacing [vehicle_can] dbc")
     r.add_argument(
         "--check",
         action="store_true",
@@ -89,6 +90,14 @@ def _run(args: argparse.Namespace) -> int:
         cfg = EdgeConfig.load(args.config)
     except (ConfigError, ValueError, OSError) as exc:
         raise CommandError(str(exc)) from None
+    if args.dbc is not None:
+        from dataclasses import replace
+
+        from railfbg.cli import UsageError
+
+        if cfg.vehicle_bus is None:
+            raise UsageError(f"--dbc: {args.config} has no [vehicle_can] table")
+        cfg = replace(cfg, vehicle_bus=replace(cfg.vehicle_bus, dbc=str(args.dbc)))
     if args.check:
         from railfbg.edge.check import check
 
