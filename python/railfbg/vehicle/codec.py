@@ -25,7 +25,14 @@ from typing import TYPE_CHECKING, Any
 import can
 
 from railfbg.vehicle.config import AUTO, VehicleConfig, VehicleError
-from railfbg.vehicle.dbc import PARAMETERS, find_parameter, load_dbc, pgn_of, spn_of
+from railfbg.vehicle.dbc import (
+    PARAMETERS,
+    find_parameter,
+    load_dbc,
+    pgn_of,
+    spn_of,
+    warn_once,
+)
 
 if TYPE_CHECKING:
     from cantools.database.can import Message as DbcMessage
@@ -260,7 +267,7 @@ class VehicleCodec:
             for reader in table.values():
                 reader.seal()
         for w in self.warnings[len(loaded.warnings) :]:
-            log.warning("%s", w)
+            warn_once(w)
 
     def _add(self, kind: str, message: DbcMessage, field: SignalField | None) -> None:
         j1939 = _j1939(message)

@@ -90,8 +90,18 @@ def load_dbc(path: Path) -> LoadedDbc:
         raise VehicleError(f"{path}: no such DBC file (vehicle_can.dbc)") from None
     loaded = _load(str(path), st.st_mtime_ns, st.st_size)
     for w in loaded.warnings:
-        log.warning("%s", w)
+        warn_once(w)
     return loaded
+
+
+_warned: set[str] = set()
+
+
+def warn_once(text: str) -> None:
+    """Log a DBC warning once per process (several codecs read the same DBC)."""
+    if text not in _warned:
+        _warned.add(text)
+        log.warning("%s", text)
 
 
 _UNUSED_VAL = re.compile(r"VAL_ (\d+) (\w+)")
