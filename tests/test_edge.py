@@ -100,10 +100,13 @@ def test_config_errors_name_the_field(
 
 
 def test_run_check_validates_the_config(tmp_path: Path) -> None:
+    # --check loads the calibration (tests/test_edge_check.py: every other part)
+    cal = Path(__file__).resolve().parents[1] / "fixtures" / "ingest-calibration.json"
+    (tmp_path / "cal.json").write_text(cal.read_text())
     r = _cli("run", _toml(tmp_path, GOOD), "--check")
     assert r.returncode == 0 and "ok" in r.stdout
     r = _cli("run", _toml(tmp_path, GOOD.replace("fixed_mps = 20.0", "fixed_mps = -1")), "--check")
-    assert r.returncode == 2 and "speed.fixed_mps" in r.stderr
+    assert r.returncode == 1 and "speed.fixed_mps" in r.stderr
 
 
 # -- pairing -----------------------------------------------------------------------------------
@@ -308,7 +311,7 @@ def test_replay_reports_what_and_where(break_capture: tuple[Path, Path]) -> None
     kinds = {(d["side"], d["kind"]) for d in out["detections"]}
     assert ("left", "break") in kinds
     r = _cli("replay", cap.with_suffix(".nope"), "--calibration", cal)
-    assert r.returncode == 2 and "no such capture" in r.stderr
+    assert r.returncode == 1 and "no such capture" in r.stderr
 
 
 def test_run_stops_cleanly_on_sigterm(break_capture: tuple[Path, Path], tmp_path: Path) -> None:

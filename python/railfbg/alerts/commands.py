@@ -14,12 +14,23 @@ from typing import Any
 
 
 def add_link_args(p: argparse.ArgumentParser, default_mode: str = "peer") -> None:
-    """zenoh session options shared by the commands (passed through to zenoh's config)."""
-    g = p.add_argument_group("zenoh")
-    g.add_argument("--mode", choices=("peer", "client", "router"), default=default_mode)
-    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
-    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    """zenoh session options shared by the commands (passed through to zenoh's config). With
+    ``--zenoh-config`` the file is the base and only the options given override it."""
+    g = p.add_argument_group(
+        "zenoh",
+        "A --zenoh-config file is the base; the options below override only what they name. "
+        "RUST_LOG=info (or debug) shows zenoh's own log.",
+    )
+    g.add_argument(
+        "--mode",
+        choices=("peer", "client", "router"),
+        default=None,
+        help=f"default: the config file's, else {default_mode}",
+    )
+    g.add_argument("--listen", action="append", default=None, metavar="ENDPOINT")
+    g.add_argument("--connect", action="append", default=None, metavar="ENDPOINT")
     g.add_argument("--zenoh-config", metavar="FILE", help="a zenoh JSON5 config file")
+    p.set_defaults(zenoh_default_mode=default_mode)
     g.add_argument("--user", help="zenoh user/password authentication: user")
     g.add_argument("--password", help="zenoh user/password authentication: password")
     g.add_argument(
@@ -28,17 +39,26 @@ def add_link_args(p: argparse.ArgumentParser, default_mode: str = "peer") -> Non
     g.add_argument("--tls-root-ca", metavar="FILE")
     g.add_argument("--tls-cert", metavar="FILE")
     g.add_argument("--tls-key", metavar="FILE")
-    g.add_argument("--multicast-scouting", action="store_true", help="find peers by multicast")
+    g.add_argument(
+        "--multicast-scouting",
+        action="store_const",
+        const=True,
+        default=None,
+        help="find peers by multicast (default: the config file's, else off)",
+    )
 
 
 def link_from_args(args: argparse.Namespace) -> Any:
     """Build a LinkConfig from :func:`add_link_args` options."""
     from railfbg.alerts.link import LinkConfig
 
+    mode = args.mode
+    if mode is None and args.zenoh_config is None:
+        mode = args.zenoh_default_mode
     return LinkConfig(
-        mode=args.mode,
-        connect=list(args.connect),
-        listen=list(args.listen),
+        mode=mode,
+        connect=list(args.connect) if args.connect else None,
+        listen=list(args.listen) if args.listen else None,
         config_file=args.zenoh_config,
         user=args.user,
         password=args.password,
@@ -95,8 +115,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--from-m", type=float, help="odometer at or beyond (m)")
     p.add_argument("--to-m", type=float, help="odometer at or before (m)")
     p.add_argument("--limit", type=int, default=10_000)
-    p.add_argument("--radius-m", type=float, default=5.0, help="site grouping distance (m)")
-    p.add_argument("--timeout", type=float, default=5.0, help="zenoh query timeout (s)")
+    p.add_argument("--site-radius-m", type=float, default=5.0, help="site grouping distance (m)")
+    p.add_argument("--radius-m", type=float, dest="site_radius_m", help=argparse.SUPPRESS)
+    p.add_argument("--timeout-s", type=float, default=5.0, help="zenoh query timeout (s)")
+    p.add_argument("--timeout", type=float, dest="timeout_s", help=argparse.SUPPRESS)
     add_link_args(p, default_mode="client")
     p.set_defaults(handler=cmd_alerts)
 
@@ -135,8 +157,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
             collector.close()
             raise
     print(
-        f"railfbg collect: {args.name} ready, db {args.db}, listen {args.listen or '-'}, "
-        f"connect {args.connect or '-'}, signed {'yes' if keys else 'no'}",
+        f"railfbg collect: {args.name} ready, db {args.db}, {link.describe()}, "
+        f"signed {'yes' if keys else 'no'}",
         file=sys.stderr,
         flush=True,
     )
@@ -173,10 +195,10 @@ def _table(rows: list[list[str]], header: list[str]) -> None:
 def _remote(args: argparse.Namespace, prefix: str) -> list[dict[str, Any]]:
     import zenoh
 
-    from railfbg.cli import CommandError
+    from railfbg.cli import CommandError, UsageError
 
-    if not args.connect:
-        raise CommandError("give --db FILE or --connect ENDPOINT")
+    if not (args.connect or args.zenoh_config):
+        raise UsageError("give --db FILE, --connect ENDPOINT or --zenoh-config FILE")
     params = {
         k: str(v)
         for k, v in (
@@ -201,7 +223,7 @@ def _remote(args: argparse.Namespace, prefix: str) -> list[dict[str, Any]]:
         raise CommandError(f"zenoh: {exc}") from None
     out: list[dict[str, Any]] = []
     try:
-        for reply in session.get(selector, timeout=args.timeout):
+        for reply in session.get(selector, timeout=args.timeout_s):
             if reply.ok is not None:
                 out.append(json.loads(reply.ok.payload.to_bytes()))
             elif reply.err is not None:
@@ -216,7 +238,7 @@ def cmd_alerts(args: argparse.Namespace) -> int:
     from railfbg.alerts.schema import alert_from_dict
     from railfbg.alerts.sites import group_sites
     from railfbg.alerts.store import AlertStore, HistoryFilter
-    from railfbg.cli import CommandError
+    from railfbg.cli import CommandError, UsageError
 
     flt = HistoryFilter(
         fleet=args.fleet,
@@ -236,7 +258,7 @@ def cmd_alerts(args: argparse.Namespace) -> int:
             raise CommandError(str(exc)) from None
     if args.rejected:
         if store is None:
-            raise CommandError("--rejected needs --db")
+            raise UsageError("--rejected needs --db")
         rej = store.rejections(args.limit)
         if args.json:
             for r in rej:
@@ -260,7 +282,7 @@ def cmd_alerts(args: argparse.Namespace) -> int:
         # Sites from the alerts that stand (a concluded early alert is replaced by its
         # conclusion, a withdrawn one adds nothing), as the collector builds them.
         standing = store.query(dataclasses.replace(flt, current=True)) if args.sites else []
-        sites = [asdict(s) for s in group_sites(standing, radius_m=args.radius_m)]
+        sites = [asdict(s) for s in group_sites(standing, radius_m=args.site_radius_m)]
         store.close()
     elif args.sites:
         sites = _remote(args, "railfbg/sites")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -73,7 +74,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     t.add_argument(
         "--k", type=float, default=None, help="multiple of sigma (default sqrt(2 ln fs))"
     )
-    t.add_argument("--edges", type=str, default=None, help="band edges in m/s, e.g. 0,10,20,30,150")
+    t.add_argument(
+        "--edges-mps", type=str, default=None, help="band edges in m/s, e.g. 0,10,20,30,150"
+    )
+    t.add_argument("--edges", dest="edges_mps", help=argparse.SUPPRESS)
     t.set_defaults(handler=_calibrate)
 
     tr = sub.add_parser(
@@ -138,12 +142,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _floats(text: str, what: str) -> list[float]:
-    from railfbg.cli import CommandError
+    from railfbg.cli import UsageError
 
     try:
         return [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
-        raise CommandError(f"{what}: not a comma-separated list of numbers: {text!r}") from None
+        raise UsageError(f"{what}: not a comma-separated list of numbers: {text!r}") from None
 
 
 def _passes(dirs: list[Path]) -> list[Any]:
@@ -162,12 +166,12 @@ def _passes(dirs: list[Path]) -> list[Any]:
 
 
 def _corpus(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
+    from railfbg.cli import UsageError
     from railfbg.detect.corpus import passes
     from railfbg.sim.sweep import Sweep, run_sweep, summary
 
     if args.passes < 1 or (args.workers is not None and args.workers < 1):
-        raise CommandError("--passes and --workers must be >= 1")
+        raise UsageError("--passes and --workers must be >= 1")
     sweep = Sweep(
         passes(args.passes, args.seed, split=args.split, physics=args.physics),
         passes_per_shard=20,
@@ -186,11 +190,20 @@ def _calibrate(args: argparse.Namespace) -> int:
     from railfbg.cli import CommandError
     from railfbg.detect.thresholds import DEFAULT_EDGES, calibrate
     from railfbg.detect.training import default_features
+    from railfbg.progress import bar
 
-    edges = _floats(args.edges, "--edges") if args.edges else list(DEFAULT_EDGES)
+    edges = _floats(args.edges_mps, "--edges-mps") if args.edges_mps else list(DEFAULT_EDGES)
+    passes = _passes(args.corpus)
+    show = bar(len(passes))
+
+    def counted() -> Iterator[Any]:
+        for i, p in enumerate(passes, 1):
+            yield p
+            show(i)
+
     try:
         bands, report = calibrate(
-            _passes(args.corpus), default_features(), edges=edges, k=args.k, snr=args.snr
+            counted(), default_features(), edges=edges, k=args.k, snr=args.snr
         )
     except ValueError as exc:
         raise CommandError(str(exc)) from None
@@ -206,7 +219,7 @@ def _calibrate(args: argparse.Namespace) -> int:
 def _train(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from railfbg.cli import CommandError
+    from railfbg.cli import CommandError, UsageError
     from railfbg.detect.config import ThresholdBands
     from railfbg.detect.training import TrainConfig, default_features, train
     from railfbg.progress import bar
@@ -219,7 +232,7 @@ def _train(args: argparse.Namespace) -> int:
             raise CommandError(f"{args.thresholds}: not a thresholds file ({exc})") from None
         fc = replace(fc, bands=bands)
     if not 0.0 <= args.calibration_share < 1.0:
-        raise CommandError(f"--calibration-share must be in [0, 1), not {args.calibration_share}")
+        raise UsageError(f"--calibration-share must be in [0, 1), not {args.calibration_share}")
     try:
         cfg = TrainConfig(
             features=fc,
