@@ -170,10 +170,14 @@ def _event_detector() -> Detector:
     fc = FeatureConfig(kind="event")
     n = CandidateConfig().n_features(4)
     rng = np.random.default_rng(0)
-    x = rng.normal(size=(300, n))
-    y = np.eye(3)[rng.integers(0, 3, 300)]
-    early = RBFNetwork.fit(x[::-1], y, n_hidden=8, seed=1)
-    return Detector(RBFNetwork.fit(x, y, n_hidden=12, seed=0), fc, early_network=early)
+    x = rng.normal(size=(600, n))
+    # A toy rule on the finest scale's peak (log10 g, input 0): above 2 g a break, above 1 g a
+    # crack; the networks learn it well enough to call the test signal's impacts.
+    y = np.eye(3)[(x[:, 0] > 0).astype(int) + (x[:, 0] > 0.3).astype(int)]
+    early = RBFNetwork.fit(x, y, n_hidden=8, seed=1, balance=True)
+    return Detector(
+        RBFNetwork.fit(x, y, n_hidden=12, seed=0, balance=True), fc, early_network=early
+    )
 
 
 @settings(max_examples=15, deadline=None)
@@ -214,7 +218,7 @@ def test_event_model_file_round_trip(tmp_path) -> None:
     assert back.features == det.features
     x = np.random.default_rng(6).normal(0.0, 0.05, 3000)
     x[1000] += 3.0
-    assert back.detect(x, FS) == det.detect(x, FS)
+    assert back.detect(x, FS, 12.0) == det.detect(x, FS, 12.0)  # NaN positions without speed
     assert back.detect(x, FS, 10.0, early=True) == det.detect(x, FS, 10.0, early=True)
     assert back.early_network is not None and det.early_network is not None
     f = np.random.default_rng(7).normal(size=(5, CandidateConfig().n_features(4)))

@@ -61,6 +61,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "railfbg.detect.commands",
         "evaluate detectors against the baselines on a test corpus; Markdown + PNG report",
     ),
+    "evaluate-heldout": (
+        "railfbg.detect.commands",
+        "evaluate on physics held out from training (folds by rail, supports, load, bogie); "
+        "Markdown + PNG report",
+    ),
     "model-info": ("railfbg.detect.commands", "print a detector file's metadata (JSON)"),
     "run": (
         "railfbg.edge.commands",
@@ -101,6 +106,7 @@ NEEDS: dict[str, tuple[str, ...]] = {
     "demo": ("numba", "matplotlib"),
     "interrogator-sim": ("numba",),
     "evaluate": ("matplotlib",),
+    "evaluate-heldout": ("matplotlib",),
 }
 
 log = logging.getLogger("railfbg")

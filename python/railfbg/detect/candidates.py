@@ -35,7 +35,7 @@ too (None if it had no impact), so training needs no second pass.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -59,14 +59,16 @@ class CandidateConfig:
     early: int = 20
     tau: float | None = None
     noise: NoiseConfig = field(default_factory=NoiseConfig)
-    features: int = 3
-    """Feature set: 3 (set 2 and the event's time-scale energy map: the shipped one), 2 (the
-    physics- and scale-aware set, :func:`_features_v2`) or 1 (the first design's, for models
-    trained before them)."""
+    features: int = 4
+    """Feature set: 4 (set 3 without the inputs measured in units of the running noise level:
+    the shipped one), 3 (set 2 and the event's time-scale energy map), 2 (the physics- and
+    scale-aware set, :func:`_features_v2`) or 1 (the first design's). See :data:`RELATIVE`."""
 
     def __post_init__(self) -> None:
-        if self.features not in (1, 2, 3):
-            raise ValueError(f"CandidateConfig.features must be 1, 2 or 3, not {self.features!r}")
+        if self.features not in (1, 2, 3, 4):
+            raise ValueError(
+                f"CandidateConfig.features must be 1, 2, 3 or 4, not {self.features!r}"
+            )
         for name in ("hold", "max_len", "context", "impact_gap", "early"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"CandidateConfig.{name} must be >= 1")
@@ -80,7 +82,10 @@ class CandidateConfig:
     def n_features(self, levels: int) -> int:
         if self.features == 1:
             return 5 * levels + 3
-        return 5 * levels + 5 + (len(ENERGY_WINDOWS) * levels if self.features == 3 else 0)
+        n3 = 5 * levels + 5 + len(ENERGY_WINDOWS) * levels
+        if self.features == 4:
+            return n3 - len(relative_inputs(levels))
+        return n3 if self.features == 3 else 5 * levels + 5
 
 
 @dataclass(frozen=True)
@@ -240,6 +245,9 @@ def event_features(
 ) -> FloatArray:
     """One candidate's feature vector float64[cfg.n_features(levels)] (see the module doc) from
     its span's noise-unit magnitudes ``u`` and magnitudes ``a`` (float64[m, levels])."""
+    if cfg.features == 4:
+        full = _features_v2(u, a, tau, fs, replace(cfg, features=3))
+        return np.delete(full, relative_inputs(u.shape[1]))
     if cfg.features >= 2:
         return _features_v2(u, a, tau, fs, cfg)
     levels = u.shape[1]
@@ -262,6 +270,14 @@ def event_features(
     after, before = float(e[first:].sum()), float(e[:first].sum())
     out[-1] = (after - before) / (after + before + 1e-12)
     return out
+
+
+def relative_inputs(levels: int) -> list[int]:
+    """The inputs of set 3 measured in units of the running noise level (each scale's peak and
+    the coarse activity before the impact), which set 4 leaves out: they change with the noise
+    alone, and a detector leaning on them finds fewer breaks on cleaner signals (measured:
+    docs/detection.md)."""
+    return [*range(levels), 5 * levels + 4]
 
 
 ENERGY_WINDOWS = ((-40, -10), (-10, -2), (-2, 3), (3, 12), (12, 40), (40, 100))
