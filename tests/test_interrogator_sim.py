@@ -15,11 +15,11 @@ import pytest
 
 from railfbg import _core
 from railfbg.cli import main
-from railfbg.edge.interrogator_sim import PlayReport, TripSignal, play
-from railfbg.edge.trip import Trip, TripItem
 from railfbg.ingest import Calibration, Converter
 from railfbg.sim import simulate
 from railfbg.sim.interrogator import InterrogatorModel
+from railfbg.testbed.interrogator_sim import PlayReport, TripSignal, play
+from railfbg.testbed.trip import Trip, TripItem
 
 FS = 1_000_000
 SPD = 500

@@ -25,7 +25,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "railfbg.detect.commands",
     "railfbg.edge.commands",
     "railfbg.edge.recording",
-    "railfbg.edge.sim_commands",
+    "railfbg.testbed.commands",
 )
 
 

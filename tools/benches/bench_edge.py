@@ -34,11 +34,11 @@ from benchrow import row
 from railfbg.alerts.collector import Collector, CollectorConfig
 from railfbg.alerts.link import LinkConfig
 from railfbg.edge.config import AlertsSection, EdgeConfig, InterrogatorSection
-from railfbg.edge.interrogator_sim import play
 from railfbg.edge.pipeline import outcomes
 from railfbg.edge.runtime import JsonLog, Runtime
-from railfbg.edge.trip import Trip, TripItem
 from railfbg.sim.interrogator import InterrogatorModel
+from railfbg.testbed.interrogator_sim import play
+from railfbg.testbed.trip import Trip, TripItem
 from railfbg.vehicle.config import VehicleConfig
 
 QUICK = "--quick" in sys.argv

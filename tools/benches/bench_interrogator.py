@@ -24,9 +24,9 @@ import time
 import numpy as np
 from benchrow import row
 
-from railfbg.edge.interrogator_sim import play
-from railfbg.edge.trip import Trip, section_plans, simulate_section
 from railfbg.sim.interrogator import InterrogatorModel
+from railfbg.testbed.interrogator_sim import play
+from railfbg.testbed.trip import Trip, section_plans, simulate_section
 
 BLOCK = 65536
 SECONDS = float(os.environ.get("BENCH_INTERROGATOR_SECONDS", "5"))

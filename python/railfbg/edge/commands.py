@@ -190,7 +190,7 @@ def _replay(args: argparse.Namespace) -> int:
 
 def _demo(args: argparse.Namespace) -> int:
     from railfbg.cli import CommandError
-    from railfbg.edge.demo import DemoError, run_demo
+    from railfbg.testbed.demo import DemoError, run_demo
 
     try:
         return run_demo(

@@ -66,7 +66,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 def _demo(args: argparse.Namespace) -> int:
     from railfbg.cli import CommandError
-    from railfbg.ingest import demo
+    from railfbg.testbed import ingest_demo as demo
 
     if not 0.01 <= args.duration <= 60:
         raise CommandError(f"--duration must be between 0.01 and 60 s, not {args.duration}")

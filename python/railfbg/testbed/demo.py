@@ -28,8 +28,8 @@ from railfbg.edge.config import AlertsSection, EdgeConfig, InterrogatorSection
 from railfbg.edge.engine import FeatureBlock
 from railfbg.edge.pipeline import Detection, outcomes
 from railfbg.edge.runtime import JsonLog, Runtime
-from railfbg.edge.trip import Trip, TripItem
 from railfbg.sim.interrogator import InterrogatorModel
+from railfbg.testbed.trip import Trip, TripItem
 from railfbg.vehicle.config import VehicleConfig
 
 FloatArray = npt.NDArray[np.float64]
@@ -135,7 +135,7 @@ def run_demo(
     quiet: bool = False,
 ) -> int:
     """Run the demo into folder ``out``; returns the exit status (0: every defect found)."""
-    from railfbg.edge.interrogator_sim import PlayReport, play
+    from railfbg.testbed.interrogator_sim import PlayReport, play
 
     out.mkdir(parents=True, exist_ok=True)
     for stale in ("outbox.sqlite", "wayside.sqlite"):

@@ -1,7 +1,7 @@
 """The simulated interrogator: a simulated trip played as UDP datagrams at 1 MS/s, in real time.
 
 ``play(trip, to="udp://127.0.0.1:5600") -> PlayReport`` simulates both wheels of a
-:class:`~railfbg.edge.trip.Trip` section by section (in a worker process when the trip has more
+:class:`~railfbg.testbed.trip.Trip` section by section (in a worker process when the trip has more
 than one section, so the simulator never holds up the pacing), interpolates the simulator's
 output linearly to the interrogator rate block by block, turns it into photodiode counts with the
 Rust forward model (``InterrogatorModel.synthesizer``) and sends one frame per datagram
@@ -44,15 +44,15 @@ from urllib.parse import urlparse
 import numpy as np
 import numpy.typing as npt
 
-from railfbg.edge.trip import (
+from railfbg.ingest.capture import encode_frame
+from railfbg.sim.interrogator import InterrogatorModel
+from railfbg.testbed.trip import (
     SectionPlan,
     Trip,
     section_plans,
     simulate_section,
     stitch,
 )
-from railfbg.ingest.capture import encode_frame
-from railfbg.sim.interrogator import InterrogatorModel
 
 #: Largest UDP payload (IPv4).
 MAX_DATAGRAM = 65_507

@@ -43,8 +43,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from railfbg.cli import CommandError
-    from railfbg.edge.interrogator_sim import PlayReport, play
-    from railfbg.edge.trip import Trip
+    from railfbg.testbed.interrogator_sim import PlayReport, play
+    from railfbg.testbed.trip import Trip
 
     try:
         trip = Trip.load(args.trip) if args.trip else Trip()
