@@ -14,6 +14,7 @@ import sys
 from collections.abc import Sequence
 
 from railfbg import __version__
+from railfbg.errors import CommandError
 
 # Modules that add subcommands, in the order they appear in --help.
 COMMAND_MODULES: tuple[str, ...] = (
@@ -27,10 +28,6 @@ COMMAND_MODULES: tuple[str, ...] = (
     "railfbg.edge.recording",
     "railfbg.testbed.commands",
 )
-
-
-class CommandError(Exception):
-    """A user-facing failure: printed as one line, exit status 2."""
 
 
 class _Formatter(argparse.HelpFormatter):
@@ -76,8 +73,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    # Run through the package's own module object so that CommandError is the class the command
-    # modules raise (``python -m`` would otherwise load this file twice, as two modules).
-    from railfbg.cli import main as _main
-
-    sys.exit(_main())
+    sys.exit(main())

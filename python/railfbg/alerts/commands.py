@@ -105,7 +105,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
     """Run the collector until interrupted."""
     from railfbg.alerts.collector import Collector, CollectorConfig
     from railfbg.alerts.signing import load_keys
-    from railfbg.cli import CommandError
+    from railfbg.errors import CommandError
 
     try:
         keys = load_keys(args.keys) if args.keys else None
@@ -173,7 +173,7 @@ def _table(rows: list[list[str]], header: list[str]) -> None:
 def _remote(args: argparse.Namespace, prefix: str) -> list[dict[str, Any]]:
     import zenoh
 
-    from railfbg.cli import CommandError
+    from railfbg.errors import CommandError
 
     if not args.connect:
         raise CommandError("give --db FILE or --connect ENDPOINT")
@@ -216,7 +216,7 @@ def cmd_alerts(args: argparse.Namespace) -> int:
     from railfbg.alerts.schema import alert_from_dict
     from railfbg.alerts.sites import group_sites
     from railfbg.alerts.store import AlertStore, HistoryFilter
-    from railfbg.cli import CommandError
+    from railfbg.errors import CommandError
 
     flt = HistoryFilter(
         fleet=args.fleet,

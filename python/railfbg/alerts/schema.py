@@ -24,6 +24,8 @@ import uuid
 from dataclasses import dataclass, field
 from typing import Any
 
+from railfbg.errors import RailfbgError
+
 SCHEMA = "railfbg.alert"
 VERSION = 2
 KINDS = ("crack", "break")
@@ -44,7 +46,7 @@ MAX_TEXT = 128
 _SEGMENT = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 
 
-class AlertError(ValueError):
+class AlertError(RailfbgError, ValueError):
     """An alert (or its key) that cannot be accepted; ``reason`` is a short machine-readable tag."""
 
     def __init__(self, reason: str, detail: str) -> None:

@@ -20,6 +20,7 @@ from typing import Any
 from railfbg.alerts.schema import KINDS, STAGES
 from railfbg.dashboard.labels import STATUSES, validate_label
 from railfbg.dashboard.view import AlertRow, FleetView, SiteView, Snapshot
+from railfbg.errors import RailfbgError
 
 MAX_LIMIT = 1000
 DEFAULT_LIMIT = 100
@@ -28,7 +29,7 @@ _SEGMENT = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 LABEL_FILTERS = (*STATUSES, "none")
 
 
-class ApiError(Exception):
+class ApiError(RailfbgError):
     """A request the API refuses: ``status`` is the HTTP status, ``message`` says why."""
 
     def __init__(self, status: int, message: str) -> None:

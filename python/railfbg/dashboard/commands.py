@@ -43,7 +43,7 @@ def add_http_args(p: argparse.ArgumentParser, default: str | None) -> None:
 
 
 def _first_line(path: str, what: str) -> str:
-    from railfbg.cli import CommandError
+    from railfbg.errors import CommandError
 
     try:
         with open(path, encoding="utf-8") as f:
@@ -57,8 +57,8 @@ def _first_line(path: str, what: str) -> str:
 
 def server_from_args(args: argparse.Namespace, db_path: str, site_radius_m: float) -> Any:
     """Build (not start) the :class:`DashboardServer` the options describe; CommandError if bad."""
-    from railfbg.cli import CommandError
     from railfbg.dashboard.server import DashboardConfig, DashboardServer, parse_http_address
+    from railfbg.errors import CommandError
 
     try:
         host, port = parse_http_address(args.http)

@@ -86,7 +86,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _floats(text: str, what: str) -> list[float]:
-    from railfbg.cli import CommandError
+    from railfbg.errors import CommandError
 
     try:
         return [float(v) for v in text.split(",") if v.strip()]
@@ -95,8 +95,8 @@ def _floats(text: str, what: str) -> list[float]:
 
 
 def _passes(dirs: list[Path]) -> list[Any]:
-    from railfbg.cli import CommandError
     from railfbg.detect.corpus import read_passes
+    from railfbg.errors import CommandError
 
     out = []
     for d in dirs:
@@ -110,8 +110,8 @@ def _passes(dirs: list[Path]) -> list[Any]:
 
 
 def _corpus(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
     from railfbg.detect.corpus import passes
+    from railfbg.errors import CommandError
     from railfbg.sim.sweep import Sweep, run_sweep, summary
 
     if args.passes < 1 or (args.workers is not None and args.workers < 1):
@@ -128,9 +128,9 @@ def _corpus(args: argparse.Namespace) -> int:
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
     from railfbg.detect.thresholds import DEFAULT_EDGES, calibrate
     from railfbg.detect.training import default_features
+    from railfbg.errors import CommandError
 
     edges = _floats(args.edges, "--edges") if args.edges else list(DEFAULT_EDGES)
     try:
@@ -151,9 +151,9 @@ def _calibrate(args: argparse.Namespace) -> int:
 def _train(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from railfbg.cli import CommandError
     from railfbg.detect.detector import ThresholdBands
     from railfbg.detect.training import TrainConfig, default_features, train
+    from railfbg.errors import CommandError
     from railfbg.progress import bar
 
     fc = replace(default_features(), kind=args.features)
@@ -179,12 +179,12 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
     from railfbg.detect import baselines, evaluate, report
     from railfbg.detect.detector import Detector
     from railfbg.detect.rbf import ModelFileError
     from railfbg.detect.thresholds import calibrate
     from railfbg.detect.training import default_features
+    from railfbg.errors import CommandError
     from railfbg.progress import bar
 
     snrs = _floats(args.snr, "--snr")
@@ -220,9 +220,9 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _model_info(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
     from railfbg.detect.detector import DEFAULT_MODEL, FORMAT, VERSION
     from railfbg.detect.rbf import ModelFileError, load_npz
+    from railfbg.errors import CommandError
 
     path = args.model or DEFAULT_MODEL
     try:

@@ -21,6 +21,8 @@ import numpy.typing as npt
 import scipy.cluster.vq
 import scipy.linalg
 
+from railfbg.errors import RailfbgError
+
 FloatArray = npt.NDArray[np.float64]
 
 FORMAT = "railfbg.rbf"
@@ -29,7 +31,7 @@ _CHUNK = 8192  # rows per Gram-matrix update in training
 _ROWS = 2048  # rows per prediction block (n x K x d temporaries stay a few MB)
 
 
-class ModelFileError(ValueError):
+class ModelFileError(RailfbgError, ValueError):
     """A model file that is corrupt, of another format or version, or inconsistent."""
 
 

@@ -65,9 +65,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
     from railfbg.edge.config import ConfigError, EdgeConfig
     from railfbg.edge.runtime import Runtime
+    from railfbg.errors import CommandError
 
     try:
         cfg = EdgeConfig.load(args.config)
@@ -84,10 +84,10 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _replay(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
     from railfbg.edge.config import DetectorSection, EdgeConfig, InterrogatorSection
     from railfbg.edge.pipeline import TrackOdometry, outcomes
     from railfbg.edge.runtime import JsonLog, Runtime
+    from railfbg.errors import CommandError
 
     odometry = None
     if args.can_log is not None:
@@ -189,7 +189,7 @@ def _replay(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
+    from railfbg.errors import CommandError
     from railfbg.testbed.demo import DemoError, run_demo
 
     try:

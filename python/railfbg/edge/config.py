@@ -48,6 +48,7 @@ from pathlib import Path
 from typing import Any
 
 from railfbg.alerts.link import LinkConfig
+from railfbg.errors import RailfbgError
 from railfbg.vehicle.config import VehicleConfig, VehicleError
 
 if sys.version_info >= (3, 11):
@@ -56,7 +57,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 
-class ConfigError(ValueError):
+class ConfigError(RailfbgError, ValueError):
     """A config value that cannot be used; the message names the file and the field."""
 
 

@@ -79,7 +79,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _record(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
+    from railfbg.errors import CommandError
 
     if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
         raise CommandError(f"--seconds must be a positive number, not {args.seconds}")

@@ -65,7 +65,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
+    from railfbg.errors import CommandError
     from railfbg.testbed import ingest_demo as demo
 
     if not 0.01 <= args.duration <= 60:
@@ -94,7 +94,7 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _info(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
+    from railfbg.errors import CommandError
     from railfbg.ingest import CaptureReader, FrameError
 
     try:
@@ -121,7 +121,7 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _load_table(path: Path, columns: int) -> npt.NDArray[np.float64]:
-    from railfbg.cli import CommandError
+    from railfbg.errors import CommandError
 
     try:
         if path.suffix == ".npy":
@@ -149,7 +149,7 @@ def _header_rows(path: Path) -> int:
 
 def _calibrate_grating(args: argparse.Namespace) -> int:
     from railfbg import _core
-    from railfbg.cli import CommandError
+    from railfbg.errors import CommandError
     from railfbg.ingest import Calibration, CalibrationError
 
     try:
@@ -188,7 +188,7 @@ def _calibrate_grating(args: argparse.Namespace) -> int:
 
 def _calibrate_sensitivity(args: argparse.Namespace) -> int:
     from railfbg import _core
-    from railfbg.cli import CommandError
+    from railfbg.errors import CommandError
     from railfbg.ingest import Calibration, CalibrationError, Converter, FrameError, read_capture
 
     try:

@@ -43,7 +43,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
+    from railfbg.errors import CommandError
     from railfbg.sim.scenario import Scenario
     from railfbg.sim.solver import simulate
 
@@ -67,7 +67,7 @@ def _simulate(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
+    from railfbg.errors import CommandError
     from railfbg.sim.sweep import Sweep, dask_submitter, run_sweep, summary
 
     try:

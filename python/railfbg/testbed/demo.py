@@ -28,6 +28,7 @@ from railfbg.edge.config import AlertsSection, EdgeConfig, InterrogatorSection
 from railfbg.edge.engine import FeatureBlock
 from railfbg.edge.pipeline import Detection, outcomes
 from railfbg.edge.runtime import JsonLog, Runtime
+from railfbg.errors import RailfbgError
 from railfbg.sim.interrogator import InterrogatorModel
 from railfbg.testbed.trip import Trip, TripItem
 from railfbg.vehicle.config import VehicleConfig
@@ -37,7 +38,7 @@ DEFECT_CLASS = {"crack": "crack", "squat": "crack", "break": "break"}
 MATCH_M = 3.0
 
 
-class DemoError(RuntimeError):
+class DemoError(RailfbgError, RuntimeError):
     """The demo could not run (a port, a part that failed to start)."""
 
 

@@ -33,7 +33,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def _info(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from railfbg.cli import CommandError
+    from railfbg.errors import CommandError
     from railfbg.vehicle import VehicleConfig, VehicleError, read_log
 
     cfg: dict[str, Any] = {}

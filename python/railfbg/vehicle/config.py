@@ -8,6 +8,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from railfbg.errors import RailfbgError
+
 #: The DBC shipped in the wheel (fixtures/vehicle.dbc links to it): J1939 CCVS1, VDHR and TCO1.
 DEFAULT_DBC = Path(__file__).with_name("vehicle.dbc")
 
@@ -16,7 +18,7 @@ _OPTIONAL_NAMES = ("distance_message", "motion_message", "motion_signal", "direc
 ODOMETRY = ("auto", "speed")
 
 
-class VehicleError(ValueError):
+class VehicleError(RailfbgError, ValueError):
     """A vehicle-bus setting, DBC or log that cannot be used; the message names the field, file
     or signal."""
 
