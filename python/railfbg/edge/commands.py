@@ -1,5 +1,4 @@
-"""``railfbg run`` (the edge daemon), ``railfbg replay`` (a capture through the whole chain) and
-``railfbg demo`` (a simulated trip end to end)."""
+"""``railfbg run`` (the edge daemon) and ``railfbg replay`` (a capture through the whole chain)."""
 
 from __future__ import annotations
 
@@ -11,7 +10,7 @@ from typing import Any
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add ``run``, ``replay`` and ``demo`` to the ``railfbg`` parser."""
+    """Add ``run`` and ``replay`` to the ``railfbg`` parser."""
     r = sub.add_parser(
         "run",
         help="the edge daemon: interrogator -> detector -> alerts (one TOML config)",
@@ -45,23 +44,6 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     rp.add_argument("--right-column", type=int, default=5)
     rp.add_argument("--json", action="store_true", help="one JSON document instead of a table")
     rp.set_defaults(handler=_replay)
-
-    d = sub.add_parser(
-        "demo",
-        help="a simulated 2 km trip end to end: interrogator -> UDP -> engine -> zenoh",
-        description=(
-            "Simulate a 2 km trip (a crack, a break, joints, a frog and a switch), play it as "
-            "a 1 MS/s interrogator over UDP on loopback with CAN speed on a virtual bus, run "
-            "the edge chain on it and publish to a wayside collector over zenoh, all in this "
-            "command; then print truth against detections and write plots."
-        ),
-    )
-    d.add_argument("-o", "--output", type=Path, default=Path("out/demo"), help="folder")
-    d.add_argument("--speed", type=float, default=25.0, help="train speed, m/s (default 25)")
-    d.add_argument("--length", type=float, default=2000.0, help="trip length, m (default 2000)")
-    d.add_argument("--loss", type=float, default=0.0, help="datagram loss probability")
-    d.add_argument("--seed", type=int, default=7)
-    d.set_defaults(handler=_demo)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -186,18 +168,6 @@ def _replay(args: argparse.Namespace) -> int:
     if f.get("last_error"):
         print(f"  last error: {f['last_error']}")
     return 0
-
-
-def _demo(args: argparse.Namespace) -> int:
-    from railfbg.errors import CommandError
-    from railfbg.testbed.demo import DemoError, run_demo
-
-    try:
-        return run_demo(
-            args.output, speed=args.speed, length=args.length, loss=args.loss, seed=args.seed
-        )
-    except DemoError as exc:
-        raise CommandError(str(exc)) from None
 
 
 def fault_line(counters: dict[str, Any]) -> str:

@@ -1,4 +1,4 @@
-"""``railfbg`` subcommands of the ingest part: ingest-demo, capture-info, calibrate."""
+"""``railfbg`` subcommands of the ingest part: capture-info, calibrate."""
 
 from __future__ import annotations
 
@@ -13,21 +13,6 @@ import numpy.typing as npt
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add the ingest subcommands to the ``railfbg`` parser."""
-    p = sub.add_parser(
-        "ingest-demo",
-        help="synthesise a short interrogator capture, ingest it, print and plot the result",
-        description=(
-            "Synthesise 0.5 s of 1 MS/s, 16-channel interrogator counts for two tri-axial "
-            "axle-box sensors (with a dropped and a damaged frame), write a capture file, stream "
-            "it back, convert counts to acceleration and compare with what was applied."
-        ),
-    )
-    p.add_argument("--out", type=Path, default=Path("out"), help="output folder (default: out)")
-    p.add_argument("--duration", type=float, default=0.5, help="seconds of signal (default 0.5)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--no-plot", action="store_true", help="skip the PNG")
-    p.set_defaults(handler=_demo)
-
     p = sub.add_parser(
         "capture-info",
         help="summarise a capture file: layout, frames, damage",
@@ -62,35 +47,6 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     s.add_argument("--reference", type=Path, required=True)
     s.add_argument("--out", type=Path, required=True)
     s.set_defaults(handler=_calibrate_sensitivity)
-
-
-def _demo(args: argparse.Namespace) -> int:
-    from railfbg.errors import CommandError
-    from railfbg.testbed import ingest_demo as demo
-
-    if not 0.01 <= args.duration <= 60:
-        raise CommandError(f"--duration must be between 0.01 and 60 s, not {args.duration}")
-    r = demo.run(args.out, duration_s=args.duration, seed=args.seed, plot=not args.no_plot)
-    st = r.stats
-    rate = r.samples / r.seconds / 1e6 if r.seconds > 0 else float("nan")
-    print(f"capture      {r.capture} ({r.capture.stat().st_size / 1e6:.1f} MB)")
-    print(
-        f"frames       {st['frames']} good, {st['bad_frames']} damaged "
-        f"({st['bytes_skipped']} bytes skipped), {st['missing_frames']} missing, "
-        f"{st['duplicates']} duplicate"
-    )
-    for off, msg in r.errors[:3]:
-        print(f"  damage at byte {off}: {msg}")
-    print(
-        f"samples      {r.samples} converted, {r.invalid} invalid "
-        f"({rate:.1f} M samples/s through read + convert)"
-    )
-    print("axis          rms error  predicted (m/s^2, from the photodiode noise model)")
-    for name, e, p in zip(demo.AXES, r.rms_error, r.predicted, strict=True):
-        print(f"  {name:10s}  {e:9.4f}  {p:9.4f}")
-    if r.plot:
-        print(f"plot         {r.plot}")
-    return 0
 
 
 def _info(args: argparse.Namespace) -> int:

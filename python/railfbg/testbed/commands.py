@@ -1,4 +1,5 @@
-"""``railfbg interrogator-sim``: play a simulated trip as interrogator datagrams (and CAN speed)."""
+"""The bench's subcommands: ``interrogator-sim`` (a simulated trip as interrogator datagrams and CAN
+speed), ``demo`` (a simulated trip end to end) and ``ingest-demo`` (a synthetic capture ingested)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from typing import Any
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add ``interrogator-sim`` to the ``railfbg`` parser."""
+    """Add ``interrogator-sim``, ``demo`` and ``ingest-demo`` to the ``railfbg`` parser."""
     p = sub.add_parser(
         "interrogator-sim",
         help="play a simulated trip as 1 MS/s interrogator UDP datagrams, with CAN speed frames",
@@ -39,6 +40,38 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--report-out", type=Path, default=None, help="write the play report JSON")
     p.add_argument("--max-pace", action="store_true", help="send as fast as possible")
     p.set_defaults(handler=_run)
+
+    d = sub.add_parser(
+        "demo",
+        help="a simulated 2 km trip end to end: interrogator -> UDP -> engine -> zenoh",
+        description=(
+            "Simulate a 2 km trip (a crack, a break, joints, a frog and a switch), play it as "
+            "a 1 MS/s interrogator over UDP on loopback with CAN speed on a virtual bus, run "
+            "the edge chain on it and publish to a wayside collector over zenoh, all in this "
+            "command; then print truth against detections and write plots."
+        ),
+    )
+    d.add_argument("-o", "--output", type=Path, default=Path("out/demo"), help="folder")
+    d.add_argument("--speed", type=float, default=25.0, help="train speed, m/s (default 25)")
+    d.add_argument("--length", type=float, default=2000.0, help="trip length, m (default 2000)")
+    d.add_argument("--loss", type=float, default=0.0, help="datagram loss probability")
+    d.add_argument("--seed", type=int, default=7)
+    d.set_defaults(handler=_demo)
+
+    p = sub.add_parser(
+        "ingest-demo",
+        help="synthesise a short interrogator capture, ingest it, print and plot the result",
+        description=(
+            "Synthesise 0.5 s of 1 MS/s, 16-channel interrogator counts for two tri-axial "
+            "axle-box sensors (with a dropped and a damaged frame), write a capture file, stream "
+            "it back, convert counts to acceleration and compare with what was applied."
+        ),
+    )
+    p.add_argument("--out", type=Path, default=Path("out"), help="output folder (default: out)")
+    p.add_argument("--duration", type=float, default=0.5, help="seconds of signal (default 0.5)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-plot", action="store_true", help="skip the PNG")
+    p.set_defaults(handler=_ingest_demo)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -111,3 +144,44 @@ def _print(d: dict[str, Any]) -> None:
     )
     print(f"CAN frames   {d['can_frames']}")
     print(f"simulator    {d['sections']} sections, waited {d['sim_wait_s']:.2f} s")
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from railfbg.errors import CommandError
+    from railfbg.testbed.demo import DemoError, run_demo
+
+    try:
+        return run_demo(
+            args.output, speed=args.speed, length=args.length, loss=args.loss, seed=args.seed
+        )
+    except DemoError as exc:
+        raise CommandError(str(exc)) from None
+
+
+def _ingest_demo(args: argparse.Namespace) -> int:
+    from railfbg.errors import CommandError
+    from railfbg.testbed import ingest_demo as demo
+
+    if not 0.01 <= args.duration <= 60:
+        raise CommandError(f"--duration must be between 0.01 and 60 s, not {args.duration}")
+    r = demo.run(args.out, duration_s=args.duration, seed=args.seed, plot=not args.no_plot)
+    st = r.stats
+    rate = r.samples / r.seconds / 1e6 if r.seconds > 0 else float("nan")
+    print(f"capture      {r.capture} ({r.capture.stat().st_size / 1e6:.1f} MB)")
+    print(
+        f"frames       {st['frames']} good, {st['bad_frames']} damaged "
+        f"({st['bytes_skipped']} bytes skipped), {st['missing_frames']} missing, "
+        f"{st['duplicates']} duplicate"
+    )
+    for off, msg in r.errors[:3]:
+        print(f"  damage at byte {off}: {msg}")
+    print(
+        f"samples      {r.samples} converted, {r.invalid} invalid "
+        f"({rate:.1f} M samples/s through read + convert)"
+    )
+    print("axis          rms error  predicted (m/s^2, from the photodiode noise model)")
+    for name, e, p in zip(demo.AXES, r.rms_error, r.predicted, strict=True):
+        print(f"  {name:10s}  {e:9.4f}  {p:9.4f}")
+    if r.plot:
+        print(f"plot         {r.plot}")
+    return 0
