@@ -20,7 +20,7 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from types import FrameType
 
-from railfbg.sim.sweep import ShardDone, ShardLost, ShardTask, describe_error, run_shard
+from railfbg.sim.shard import ShardDone, ShardLost, ShardTask, describe_error, run_shard
 
 MAX_RESTARTS = 20
 """Fresh pools after a break before the shards left are given up (reported lost)."""
