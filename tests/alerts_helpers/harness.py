@@ -20,14 +20,14 @@ import zenoh
 
 HERE = Path(__file__).resolve().parent
 EDGE = HERE / "edge.py"
-# The real ``railfbg`` CLI frame (railfbg.cli.main) with only the alerts subcommands registered,
-# so these tests do not depend on the import state of other parts being worked on in the same
-# tree. Not ``python -m railfbg.cli``: that runs cli.py as __main__, whose CommandError is then a
-# different class from the one the command modules raise.
+# The real ``railfbg`` CLI frame (railfbg.cli.main) with only the wayside's subcommands registered
+# (alerts, and the dashboard's, which adds ``collect --http``), so these tests do not depend on
+# the import state of other parts being worked on in the same tree.
 RAILFBG = [
     sys.executable,
     "-c",
-    "import sys, railfbg.cli as c; c.COMMAND_MODULES = ('railfbg.alerts.commands',); "
+    "import sys, railfbg.cli as c; "
+    "c.COMMAND_MODULES = ('railfbg.alerts.commands', 'railfbg.dashboard.commands'); "
     "sys.exit(c.main())",
 ]
 

@@ -70,9 +70,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--stats-interval", type=float, default=0.0, help="print counters every S seconds"
     )
     add_link_args(p)
-    from railfbg.dashboard.commands import add_http_args
-
-    add_http_args(p, default=None)  # --http HOST:PORT also serves the dashboard (docs/dashboard.md)
+    # --http HOST:PORT (the dashboard in this process, docs/dashboard.md) is added to this parser
+    # by railfbg.dashboard.commands, registered after this module: alerts runs on the car and
+    # does not import the wayside's web server.
     p.set_defaults(handler=cmd_collect)
 
     p = sub.add_parser(
@@ -126,11 +126,10 @@ def cmd_collect(args: argparse.Namespace) -> int:
     except Exception as exc:  # zenoh.ZError: endpoint in use, router unreachable
         raise CommandError(f"zenoh: {exc}") from None
     web = None
-    if args.http is not None:
-        from railfbg.dashboard.commands import server_from_args
-
+    make_web = getattr(args, "web_server", None)  # set with --http by railfbg.dashboard.commands
+    if make_web is not None and getattr(args, "http", None) is not None:
         try:
-            web = server_from_args(args, args.db, args.site_radius_m).start()
+            web = make_web(args, args.db, args.site_radius_m).start()
         except CommandError:
             collector.close()
             raise

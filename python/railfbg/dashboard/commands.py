@@ -104,7 +104,7 @@ def server_from_args(args: argparse.Namespace, db_path: str, site_radius_m: floa
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add ``dashboard`` to the ``railfbg`` parser."""
+    """Add ``dashboard`` to the ``railfbg`` parser, and ``--http`` to ``collect`` if it is there."""
     p = sub.add_parser(
         "dashboard",
         help="wayside: web page and JSON API over a collector's alert store",
@@ -118,6 +118,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--site-radius-m", type=float, default=5.0, help="site grouping distance (m)")
     add_http_args(p, default="127.0.0.1:8080")
     p.set_defaults(handler=cmd_dashboard)
+
+    # `railfbg collect --http`: the collector serves the dashboard too. Added from here because
+    # the dependency runs dashboard -> alerts, never back (alerts is on the car).
+    collect = sub.choices.get("collect")
+    if collect is not None:
+        add_http_args(collect, default=None)
+        collect.set_defaults(web_server=server_from_args)
 
 
 def cmd_dashboard(args: argparse.Namespace) -> int:
