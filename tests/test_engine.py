@@ -295,9 +295,9 @@ def test_bad_config_and_start_errors_are_clear(tmp_path: Path) -> None:
         EngineConfig(source="x.rfbg", calibration=CAL, pace="fast")  # type: ignore[arg-type]
     js = CAL.to_json()
     with pytest.raises(ValueError, match="block_samples"):
-        _core.Engine("udp://127.0.0.1:0", js, block=0)
+        _core.Engine("udp://127.0.0.1:0", js, block_samples=0)
     with pytest.raises(ValueError, match="jitter_datagrams"):
-        _core.Engine("udp://127.0.0.1:0", js, jitter_depth=0)
+        _core.Engine("udp://127.0.0.1:0", js, jitter_datagrams=0)
     with pytest.raises(ValueError, match="bad rates"):
         _core.Engine("udp://127.0.0.1:0", js, fs_out=2e6)
     with pytest.raises(ValueError, match="thresholds"):

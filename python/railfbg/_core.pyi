@@ -1,9 +1,19 @@
-"""Type stubs for the compiled core, railfbg._core (crates/py). Sections per crate."""
+"""Type stubs for the compiled core, railfbg._core (crates/py). Sections per crate.
+
+Names (docs/architecture.md): classes CamelCase, named as the Rust type they bind; functions and
+arguments snake_case; rates ``fs``, ``fs_in``, ``fs_out`` in Hz; counts and non-SI units in the
+name (``block_samples``, ``jitter_datagrams``, ``timeout_s``, ``t0_ns``).
+"""
 
 from typing import Any as _Any
 
 import numpy as _np
 import numpy.typing as _npt
+
+from railfbg.errors import CalibrationError as CalibrationError
+from railfbg.errors import EndOfStream as EndOfStream
+from railfbg.errors import EngineError as EngineError
+from railfbg.errors import FrameError as FrameError
 
 # --- railfbg.dsp (crates/py/src/dsp.rs) -------------------------------------------------------
 
@@ -79,11 +89,11 @@ class Chain:
         self,
         calibration_json: str,
         column: int,
-        fs_in: float,
-        fs_out: float,
+        fs_out: float = 1e3,
         wavelet: str = "db3",
         levels: int = 4,
         thresholds: list[float] | None = None,
+        input_scale: float = 1.0,
     ) -> None: ...
     def process(
         self, counts: _npt.NDArray[_np.uint16]
@@ -98,6 +108,12 @@ class Chain:
     def decimator_delay(self) -> float: ...
     @property
     def delays(self) -> list[int]: ...
+    @property
+    def fs_in(self) -> float: ...
+    @property
+    def fs_out(self) -> float: ...
+    @property
+    def input_scale(self) -> float: ...
     @property
     def replaced(self) -> int: ...
     @property
@@ -115,9 +131,6 @@ __version__: str
 FRAME_VERSION: int
 CAPTURE_VERSION: int
 
-class FrameError(ValueError): ...
-class CalibrationError(ValueError): ...
-
 def encode_frame(
     layout: dict[str, _Any], sequence: int, timestamp_ns: int, counts: _npt.NDArray[_np.uint16]
 ) -> bytes: ...
@@ -133,7 +146,7 @@ def fit_sensitivity(
     accel: _npt.NDArray[_np.float64], strain_microstrain: _npt.NDArray[_np.float64]
 ) -> tuple[_npt.NDArray[_np.float64], _npt.NDArray[_np.float64]]: ...
 
-class CaptureWriterPy:
+class CaptureWriter:
     def __init__(self, path: str, layout: dict[str, _Any], created_ns: int) -> None: ...
     def write_counts(
         self, counts: _npt.NDArray[_np.uint16], samples_per_frame: int, t0_ns: int
@@ -144,7 +157,7 @@ class CaptureWriterPy:
     def write_raw(self, data: bytes) -> None: ...
     def close(self) -> None: ...
 
-class CaptureReaderPy:
+class CaptureReader:
     def __init__(self, path: str, on_error: str = "resync") -> None: ...
     @property
     def layout(self) -> dict[str, _Any] | None: ...
@@ -156,7 +169,7 @@ class CaptureReaderPy:
         self, max_samples: int = 65536
     ) -> tuple[_npt.NDArray[_np.uint16], _npt.NDArray[_np.uint64]] | None: ...
 
-class ConverterPy:
+class Converter:
     def __init__(self, calibration_json: str) -> None: ...
     @property
     def n_channels(self) -> int: ...
@@ -214,9 +227,6 @@ class Synthesizer:
 
 # --- railfbg.edge.engine (crates/py/src/engine.rs) ---------------------------------------------
 
-class EndOfStream(Exception): ...
-class EngineError(RuntimeError): ...
-
 class Engine:
     def __init__(
         self,
@@ -224,12 +234,13 @@ class Engine:
         calibration_json: str,
         pace: str = "max",
         fs_out: float = 1e3,
-        block: int = 100,
+        block_samples: int = 100,
         wavelet: str = "db3",
         levels: int = 4,
         thresholds: list[float] | None = None,
-        queue_depth: int = 64,
-        jitter_depth: int = 16,
+        input_scale: float = 1.0,
+        queue_blocks: int = 64,
+        jitter_datagrams: int = 16,
         ring_samples: int | None = None,
         recv_buffer_bytes: int | None = None,
         max_gap_samples: int | None = None,
@@ -261,7 +272,7 @@ class Recorder:
         self,
         source: str,
         path: str,
-        jitter_depth: int = 16,
+        jitter_datagrams: int = 16,
         queue_datagrams: int = 4096,
         recv_buffer_bytes: int = 33554432,
     ) -> None: ...

@@ -136,7 +136,7 @@ def main() -> None:
         if standing[0].alert.id in acked:
             final_lat.append(acked[standing[0].alert.id] - t_meet)
     fc = rt.pipeline.detector.features
-    dec = rt.engine.info.decimator_delay / rt.engine.info.fs_out_hz  # type: ignore[union-attr]
+    dec = rt.engine.info.decimator_delay / rt.engine.info.fs_out  # type: ignore[union-attr]
     cascade = max(rt.engine.info.cascade_delays) / fc.fs  # type: ignore[union-attr]
     budget = dec + cascade + 0.05
     goal = f"<= {budget * 1e3:.0f} (filters {1e3 * (dec + cascade):.0f} + 50)"

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use railfbg_ingest::Calibration;
 
+use crate::chain::ChainConfig;
 use crate::error::{EngineError, Result};
 
 /// Where the interrogator's frames come from.
@@ -75,16 +76,11 @@ pub struct EngineConfig {
     pub pace: Pace,
     /// The interrogator's calibration: the stream must carry its grating map and sample rate.
     pub calibration: Calibration,
-    /// Decimated rate, Hz (1 kHz default).
-    pub fs_out_hz: f64,
+    /// The DSP chain after the converter: decimated rate, wavelet, levels, thresholds and the
+    /// input scale of the cascade (1 kHz, db3, 4 levels, the paper's, 1 by default).
+    pub chain: ChainConfig,
     /// Output samples per feature block (100 = 0.1 s at 1 kHz).
     pub block_samples: usize,
-    /// Wavelet name (db3 default).
-    pub wavelet: String,
-    /// Cascade levels (4 default).
-    pub levels: usize,
-    /// Hard thresholds per level, m/s^2; `None` = the paper's sigmoid.
-    pub thresholds: Option<Vec<f64>>,
     /// Feature blocks the queue to the consumer holds before blocks are dropped.
     pub queue_blocks: usize,
     /// Early datagrams the jitter buffer holds before it gives up on a missing one.
@@ -106,11 +102,8 @@ impl EngineConfig {
             source,
             pace: Pace::Max,
             calibration,
-            fs_out_hz: 1e3,
+            chain: ChainConfig::default(),
             block_samples: 100,
-            wavelet: "db3".into(),
-            levels: 4,
-            thresholds: None,
             queue_blocks: 64,
             jitter_datagrams: 16,
             // 1 s at 1 MS/s (32 MiB for 16 channels): rides out a DSP thread starved by a
@@ -123,10 +116,11 @@ impl EngineConfig {
 
     /// Check the values that do not need the stream (the DSP objects check the rest at start).
     pub fn validate(&self) -> Result<()> {
-        if !(self.fs_out_hz.is_finite() && self.fs_out_hz > 0.0) {
+        let fs_out = self.chain.fs_out;
+        if !(fs_out.is_finite() && fs_out > 0.0) {
             return Err(EngineError::config(
-                "fs_out_hz",
-                format!("{} must be finite and positive", self.fs_out_hz),
+                "fs_out",
+                format!("{fs_out} must be finite and positive"),
             ));
         }
         let positive = [

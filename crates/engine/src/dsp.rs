@@ -1,5 +1,6 @@
-//! The DSP thread: ring -> Converter -> one Decimator per acceleration column -> one
-//! WaveletCascade per column -> feature blocks.
+//! The DSP thread: ring -> [`Chain`] (Converter -> one Decimator per acceleration column ->
+//! input scale -> one WaveletCascade per column) -> feature blocks. The thread adds what a
+//! stream needs around the chain: gap fill, validity per output sample, block assembly.
 //!
 //! Markers from the acquisition thread say where, in the ring's sample sequence, the stream
 //! starts (with its first timestamp), where gaps are (so many invalid samples go in there,
@@ -14,11 +15,10 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use railfbg_decimate::{finite::all_finite, Decimator};
-use railfbg_ingest::{Converter, Stage};
 use railfbg_ring::Consumer;
-use railfbg_wavelet::Cascade;
 
 use crate::block::FeatureBlock;
+use crate::chain::{Chain, ChainOutput};
 use crate::counters::{add, set, Shared};
 use crate::cpu::thread_cpu_ns;
 use crate::error::{EngineError, Result};
@@ -83,11 +83,8 @@ pub(crate) struct Dsp {
     pub markers: Receiver<Marker>,
     pub blocks: SyncSender<FeatureBlock>,
     pub recycled: Receiver<FeatureBlock>,
-    pub converter: Converter,
-    pub decimators: Vec<Decimator>,
-    pub cascades: Vec<Cascade>,
+    pub chain: Chain,
     pub block_samples: usize,
-    pub fs_out_hz: f64,
     pub backpressure: bool,
     pub stop: Arc<AtomicBool>,
     pub shared: Arc<Shared>,
@@ -113,10 +110,8 @@ struct State {
     block_index: u64,
     accel: Vec<f64>,
     colbuf: Vec<Vec<f64>>,
-    dec: Vec<Vec<f64>>,
-    det: Vec<Vec<f64>>,
-    thr: Vec<Vec<f64>>,
-    rep: Vec<bool>,
+    /// The chain's outputs of the last pass.
+    out: ChainOutput,
     valid: Vec<Vec<bool>>,
     /// Per column, invalid input spans `[start, end)` still within reach of a future output.
     invalid: Vec<VecDeque<(u64, u64)>>,
@@ -131,23 +126,27 @@ impl Dsp {
         markers: Receiver<Marker>,
         blocks: SyncSender<FeatureBlock>,
         recycled: Receiver<FeatureBlock>,
-        converter: Converter,
-        decimators: Vec<Decimator>,
-        cascades: Vec<Cascade>,
+        chain: Chain,
         block_samples: usize,
-        fs_out_hz: f64,
         backpressure: bool,
         stop: Arc<AtomicBool>,
         shared: Arc<Shared>,
     ) -> Result<Self> {
-        let nc = converter.n_channels();
-        let cols = converter.columns(Stage::Acceleration);
-        let first = decimators
-            .first()
-            .ok_or_else(|| EngineError::config("calibration", "no acceleration columns"))?;
-        let levels = cascades.first().map_or(0, |c| c.levels());
-        let support = Support::of(first);
-        let delay = first.delay();
+        let nc = chain.converter().n_channels();
+        let cols = chain.columns().len();
+        if cols
+            != chain
+                .converter()
+                .columns(railfbg_ingest::Stage::Acceleration)
+        {
+            return Err(EngineError::config(
+                "chain",
+                "the DSP thread runs every acceleration column",
+            ));
+        }
+        let levels = chain.levels();
+        let support = Support::of(chain.decimator());
+        let delay = chain.decimator_delay();
         // An output needs at least one new input sample, so a chunk never gives more outputs
         // than inputs (the rate only goes down).
         let max_out = CHUNK + 1;
@@ -167,10 +166,13 @@ impl Dsp {
             block_index: 0,
             accel: vec![0.0; CHUNK * cols],
             colbuf: vec![vec![0.0; CHUNK]; cols],
-            dec: vec![vec![0.0; max_out]; cols],
-            det: vec![vec![0.0; max_out * levels]; cols],
-            thr: vec![vec![0.0; max_out * levels]; cols],
-            rep: vec![false; max_out],
+            out: ChainOutput {
+                len: 0,
+                acceleration: vec![vec![0.0; max_out]; cols],
+                details: vec![vec![0.0; max_out * levels]; cols],
+                thresholded: vec![vec![0.0; max_out * levels]; cols],
+                replaced: vec![vec![false; max_out]; cols],
+            },
             valid: vec![vec![true; max_out]; cols],
             invalid: vec![VecDeque::new(); cols],
             block: None,
@@ -181,11 +183,8 @@ impl Dsp {
             markers,
             blocks,
             recycled,
-            converter,
-            decimators,
-            cascades,
+            chain,
             block_samples,
-            fs_out_hz,
             backpressure,
             stop,
             shared,
@@ -268,12 +267,7 @@ impl Dsp {
     fn start(&mut self, t0_ns: u64) -> Result<()> {
         if self.state.started {
             self.flush_block();
-            for d in &mut self.decimators {
-                d.reset();
-            }
-            for c in &mut self.cascades {
-                c.reset();
-            }
+            self.chain.reset();
             for iv in &mut self.state.invalid {
                 iv.clear();
             }
@@ -312,10 +306,9 @@ impl Dsp {
             let split = a.len() / nc * cols;
             let accel = &mut self.state.accel[..n * cols];
             let (acc_a, acc_b) = accel.split_at_mut(split);
-            let conv = &mut self.converter;
-            conv.run(a, Stage::Acceleration, acc_a)
-                .and_then(|()| conv.run(b, Stage::Acceleration, acc_b))
-                .map_err(|e| EngineError::ingest("converting counts", e))?;
+            let chain = &mut self.chain;
+            chain.convert(a, acc_a)?;
+            chain.convert(b, acc_b)?;
             chunk.commit_all();
         }
         self.state.consumed += n as u64;
@@ -351,7 +344,8 @@ impl Dsp {
 
     fn publish_invalid(&self) {
         let (mut dark, mut sat, mut range) = (0, 0, 0);
-        for c in self.converter.invalid_counts() {
+        let converter = self.chain.converter();
+        for c in converter.invalid_counts() {
             dark += c.dark;
             sat += c.saturated;
             range += c.out_of_range;
@@ -361,33 +355,17 @@ impl Dsp {
         set(&self.shared.invalid_out_of_range, range);
         set(
             &self.shared.invalid_samples,
-            self.converter.invalid_samples().iter().sum(),
+            converter.invalid_samples().iter().sum(),
         );
     }
 
-    /// Decimate and cascade the first `n` samples of every column buffer, then fill blocks.
+    /// Run the first `n` samples of every column buffer through the chain, then fill blocks.
     fn columns(&mut self, n: usize) -> Result<()> {
         let st = &mut self.state;
-        let mut m = 0;
-        for (d, (x, y)) in self
-            .decimators
-            .iter_mut()
-            .zip(st.colbuf.iter().zip(st.dec.iter_mut()))
-        {
-            m = d.process(&x[..n], y)?;
-        }
+        let m = self.chain.process_columns(&st.colbuf, n, &mut st.out)?;
         st.in_index += n as u64;
         if m == 0 {
             return Ok(());
-        }
-        let levels = st.levels;
-        for (c, casc) in self.cascades.iter_mut().enumerate() {
-            casc.process(
-                &st.dec[c][..m],
-                &mut st.det[c][..levels * m],
-                &mut st.thr[c][..levels * m],
-                &mut st.rep[..m],
-            )?;
         }
         let any_invalid = st.invalid.iter().any(|iv| !iv.is_empty());
         for k in 0..m {
@@ -414,7 +392,7 @@ impl Dsp {
                 .pop()
                 .unwrap_or_else(|| FeatureBlock::new(self.block_samples, st.cols, st.levels)),
         };
-        let t = (first as f64 - st.delay) * 1e9 / self.fs_out_hz;
+        let t = (first as f64 - st.delay) * 1e9 / self.chain.fs_out();
         b.reset(st.block_index, st.t0_ns as i64 + t.round() as i64, first);
         st.block_index += 1;
         b
@@ -433,7 +411,7 @@ impl Dsp {
             let at = b.len;
             for k in 0..s {
                 for c in 0..cols {
-                    b.acceleration[(at + k) * cols + c] = st.dec[c][k0 + k];
+                    b.acceleration[(at + k) * cols + c] = st.out.acceleration[c][k0 + k];
                     b.valid[(at + k) * cols + c] = st.valid[c][k0 + k];
                 }
             }
@@ -441,8 +419,9 @@ impl Dsp {
                 for j in 0..levels {
                     let dst = (c * levels + j) * cap + at;
                     let src = j * m + k0;
-                    b.details[dst..dst + s].copy_from_slice(&st.det[c][src..src + s]);
-                    b.thresholded[dst..dst + s].copy_from_slice(&st.thr[c][src..src + s]);
+                    b.details[dst..dst + s].copy_from_slice(&st.out.details[c][src..src + s]);
+                    b.thresholded[dst..dst + s]
+                        .copy_from_slice(&st.out.thresholded[c][src..src + s]);
                 }
             }
             b.len += s;

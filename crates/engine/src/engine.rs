@@ -8,13 +8,12 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use railfbg_decimate::Decimator;
-use railfbg_ingest::{CaptureReader, Converter, OnError, Stage};
+use railfbg_ingest::{CaptureReader, OnError};
 use railfbg_ring::ring;
-use railfbg_wavelet::Cascade;
 
 use crate::acquire::{run_capture, run_udp, Feed, LayoutCheck};
 use crate::block::FeatureBlock;
+use crate::chain::Chain;
 use crate::config::{EngineConfig, Pace, Source};
 use crate::counters::{set, Counters, Shared};
 use crate::dsp::Dsp;
@@ -38,9 +37,9 @@ pub enum Next {
 #[derive(Clone, Debug, PartialEq)]
 pub struct EngineInfo {
     /// Input sample rate, Hz (the calibration's).
-    pub fs_in_hz: f64,
+    pub fs_in: f64,
     /// Decimated rate, Hz.
-    pub fs_out_hz: f64,
+    pub fs_out: f64,
     /// Acceleration columns (`3 * sets`).
     pub columns: usize,
     /// Photodiode channels per sample.
@@ -53,8 +52,10 @@ pub struct EngineInfo {
     pub decimator_delay: f64,
     /// Per level, the cascade's delay against pywt.swt, output samples.
     pub cascade_delays: Vec<usize>,
-    /// Per level threshold, m/s^2.
+    /// Per level threshold, in the cascade input's unit (m/s^2 times `input_scale`).
     pub thresholds: Vec<f64>,
+    /// Factor from m/s^2 to the cascade's input unit (see [`ChainConfig::input_scale`](crate::ChainConfig::input_scale)).
+    pub input_scale: f64,
     /// The bound UDP address (None for a capture).
     pub local_addr: Option<SocketAddr>,
 }
@@ -161,25 +162,12 @@ impl Engine {
     pub fn start(config: EngineConfig) -> Result<Self> {
         config.validate()?;
         let cal = &config.calibration;
-        let converter = Converter::new(cal).map_err(|e| EngineError::ingest("calibration", e))?;
+        let chain = Chain::new(cal, None, &config.chain)?;
         let layout = cal
             .layout()
             .map_err(|e| EngineError::ingest("calibration", e))?;
-        let nc = converter.n_channels();
-        let cols = converter.columns(Stage::Acceleration);
-        if cols == 0 {
-            return Err(EngineError::config(
-                "calibration",
-                "has no tri-axial set, so no acceleration to process",
-            ));
-        }
-        let fs_in = f64::from(cal.sample_rate_hz);
-        let decimators = (0..cols)
-            .map(|_| Decimator::new(fs_in, config.fs_out_hz))
-            .collect::<std::result::Result<Vec<_>, _>>()?;
-        let cascades = (0..cols)
-            .map(|_| Cascade::new(&config.wavelet, config.levels, config.thresholds.as_deref()))
-            .collect::<std::result::Result<Vec<_>, _>>()?;
+        let nc = chain.converter().n_channels();
+        let cols = chain.columns().len();
         let mut check = LayoutCheck::calibration(layout);
         let (producer, consumer) = ring::<u16>(config.ring_samples.saturating_mul(nc))?;
         let shared = Arc::new(Shared::default());
@@ -199,15 +187,16 @@ impl Engine {
             shared.clone(),
         );
         let info = EngineInfo {
-            fs_in_hz: fs_in,
-            fs_out_hz: config.fs_out_hz,
+            fs_in: chain.fs_in(),
+            fs_out: chain.fs_out(),
             columns: cols,
             n_channels: nc,
-            levels: config.levels,
+            levels: chain.levels(),
             block_samples: config.block_samples,
-            decimator_delay: decimators[0].delay(),
-            cascade_delays: cascades[0].delays(),
-            thresholds: cascades[0].thresholds().to_vec(),
+            decimator_delay: chain.decimator_delay(),
+            cascade_delays: chain.cascade_delays(),
+            thresholds: chain.thresholds().to_vec(),
+            input_scale: chain.input_scale(),
             local_addr: None,
         };
         let dsp = Dsp::new(
@@ -215,11 +204,8 @@ impl Engine {
             marker_rx,
             block_tx,
             recycle_rx,
-            converter,
-            decimators,
-            cascades,
+            chain,
             config.block_samples,
-            config.fs_out_hz,
             backpressure,
             stop.clone(),
             shared.clone(),

@@ -2,9 +2,9 @@
 //!
 //! ```text
 //!  UDP socket (recvmmsg) ─┐                                   ┌─> FeatureBlock queue -> consumer
-//!  capture file ──────────┴─> acquisition thread ─> ring ─> DSP thread
+//!  capture file ──────────┴─> acquisition thread ─> ring ─> DSP thread: one Chain
 //!                           decode, layout check,   u16      Converter -> Decimator per column
-//!                           jitter buffer, gaps     counts   -> WaveletCascade per column
+//!                           jitter buffer, gaps     counts   -> x input_scale -> Cascade per column
 //! ```
 //!
 //! - The acquisition thread reads datagrams in batches from a socket
@@ -18,8 +18,10 @@
 //!   railfbg-decimate rule) and the output samples whose filter support they touch are flagged
 //!   invalid in [`FeatureBlock::valid`]. Gaps longer than `max_gap_samples` restart the time base.
 //! - The DSP thread converts counts to acceleration, decimates every column (1 MS/s -> 1 kHz by
-//!   default) and runs the wavelet cascade on each, and fills [`FeatureBlock`]s of a fixed number
-//!   of output samples, stamped from the first frame's timestamp and the decimator's delay.
+//!   default) and runs the wavelet cascade on each (scaled by the chain's input scale) with a
+//!   [`Chain`] (the thread-free composition `railfbg._core.Chain` runs from Python too), and
+//!   fills [`FeatureBlock`]s of a fixed number of output samples, stamped from the first
+//!   frame's timestamp and the decimator's delay.
 //!   Blocks go to the consumer through a bounded queue; a full queue drops the block (counted) for
 //!   a live source, and waits for a capture replayed at [`Pace::Max`].
 //! - [`Counters`] snapshot every count; per-thread CPU time comes from `CLOCK_THREAD_CPUTIME_ID`.
@@ -32,6 +34,7 @@
 
 mod acquire;
 mod block;
+mod chain;
 mod config;
 mod counters;
 pub mod cpu;
@@ -43,6 +46,7 @@ pub mod sequencer;
 pub mod udp;
 
 pub use block::FeatureBlock;
+pub use chain::{Chain, ChainConfig, ChainOutput};
 pub use config::{EngineConfig, Pace, RecorderConfig, Source};
 pub use counters::{Counters, MalformedCause};
 pub use dsp::CHUNK;

@@ -1,7 +1,7 @@
 //! Bindings for railfbg-decimate, railfbg-wavelet and railfbg-ring: `Decimator`,
-//! `WaveletCascade`, `WaveletPyramid`, `RingBuffer` and the ingest -> decimate -> cascade `Chain`
-//! in `railfbg._core` (re-exported, with
-//! dataclass results, by `railfbg.dsp`).
+//! `WaveletCascade`, `WaveletPyramid`, `RingBuffer`, and the engine crate's thread-free
+//! ingest -> decimate -> cascade `Chain`, in `railfbg._core` (re-exported, with dataclass
+//! results, by `railfbg.dsp`).
 //!
 //! Input arrays must be 1-D float64 (any strides); anything else is a `TypeError` or `ValueError`
 //! naming the argument, its dtype and shape. The GIL is released around the DSP work.
@@ -15,22 +15,25 @@ use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyList;
 
+use crate::errors::{engine_err, ingest_err_in, value_err};
+
 use numpy::PyReadonlyArray2;
 use railfbg_decimate::{DecimateError, Decimator as RsDecimator};
-use railfbg_ingest::{Calibration, Converter, Stage as IngestStage};
+use railfbg_engine::{Chain as RsChain, ChainConfig, ChainOutput};
+use railfbg_ingest::Calibration;
 use railfbg_ring::{ring, Consumer, Producer, RingError};
 use railfbg_wavelet::{Cascade, Pyramid, PyramidOutput, SigmoidParams, Wavelet, WaveletError};
 
 fn dec_err(e: DecimateError) -> PyErr {
-    PyValueError::new_err(e.to_string())
+    value_err(e)
 }
 
 fn wav_err(e: WaveletError) -> PyErr {
-    PyValueError::new_err(e.to_string())
+    value_err(e)
 }
 
 fn ring_err(e: RingError) -> PyErr {
-    PyValueError::new_err(e.to_string())
+    value_err(e)
 }
 
 /// `x` as a read-only 1-D float64 array, with a clear error for the wrong type or shape.
@@ -500,55 +503,47 @@ impl RingBuffer {
     }
 }
 
-/// ingest -> decimate -> cascade on one acceleration column, in one call with the GIL released
-/// (see railfbg.dsp.Chain).
+/// ingest -> decimate -> input scale -> cascade on one acceleration column, in one call with
+/// the GIL released (see railfbg.dsp.Chain): the engine crate's `Chain`, the one the engine's
+/// DSP thread runs, on one column; this only converts arrays and errors.
 #[pyclass(module = "railfbg._core")]
 pub struct Chain {
-    converter: Converter,
-    column: usize,
-    decimator: RsDecimator,
-    cascade: Cascade,
-    /// Acceleration of the current block, `n x columns`; grows to the largest block seen.
-    accel: Vec<f64>,
-    /// The chosen column of it.
-    picked: Vec<f64>,
+    inner: RsChain,
+    out: ChainOutput,
 }
 
 #[pymethods]
 impl Chain {
     #[new]
-    #[pyo3(signature = (calibration_json, column, fs_in, fs_out, wavelet = "db3", levels = 4, thresholds = None))]
+    #[pyo3(signature = (calibration_json, column, fs_out = 1e3, wavelet = "db3", levels = 4,
+        thresholds = None, input_scale = 1.0))]
     fn new(
         calibration_json: &str,
         column: usize,
-        fs_in: f64,
         fs_out: f64,
         wavelet: &str,
         levels: usize,
         thresholds: Option<Vec<f64>>,
+        input_scale: f64,
     ) -> PyResult<Self> {
         let cal = Calibration::from_json(calibration_json)
-            .map_err(|e| PyValueError::new_err(format!("calibration: {e}")))?;
-        let converter =
-            Converter::new(&cal).map_err(|e| PyValueError::new_err(format!("calibration: {e}")))?;
-        let columns = converter.columns(IngestStage::Acceleration);
-        if column >= columns {
-            return Err(PyValueError::new_err(format!(
-                "column {column} out of range: the calibration gives {columns} acceleration columns"
-            )));
-        }
+            .map_err(|e| ingest_err_in("calibration", e))?;
+        let config = ChainConfig {
+            fs_out,
+            wavelet: wavelet.to_string(),
+            levels,
+            thresholds,
+            input_scale,
+        };
         Ok(Self {
-            converter,
-            column,
-            decimator: RsDecimator::new(fs_in, fs_out).map_err(dec_err)?,
-            cascade: Cascade::new(wavelet, levels, thresholds.as_deref()).map_err(wav_err)?,
-            accel: Vec::new(),
-            picked: Vec::new(),
+            inner: RsChain::new(&cal, Some(&[column]), &config).map_err(engine_err)?,
+            out: ChainOutput::default(),
         })
     }
 
     /// Runs counts uint16[n, channels]; returns ``(acceleration, details, thresholded,
-    /// replaced)``: the decimated column (m/s^2, float64[m]) and the cascade's outputs for it.
+    /// replaced)``: the decimated column (m/s^2, float64[m]) and the cascade's outputs for
+    /// ``acceleration * input_scale`` (float64[levels, m] twice, bool[m]).
     #[allow(clippy::type_complexity)]
     fn process<'py>(
         &mut self,
@@ -560,7 +555,7 @@ impl Chain {
         Bound<'py, PyArray2<f64>>,
         Bound<'py, PyArray1<bool>>,
     )> {
-        let channels = self.converter.n_channels();
+        let channels = self.inner.converter().n_channels();
         let shape = counts.shape();
         if shape[1] != channels {
             return Err(PyValueError::new_err(format!(
@@ -570,78 +565,68 @@ impl Chain {
         let c = counts.as_slice().map_err(|_| {
             PyValueError::new_err("counts must be C-contiguous uint16 (np.ascontiguousarray)")
         })?;
-        let n = shape[0];
-        let levels = self.cascade.levels();
-        let Self {
-            converter,
-            column,
-            decimator,
-            cascade,
-            accel,
-            picked,
-        } = self;
-        let result = py.detach(|| -> Result<_, String> {
-            let cols = converter.columns(IngestStage::Acceleration);
-            accel.resize(n * cols, 0.0);
-            converter
-                .run(c, IngestStage::Acceleration, &mut accel[..n * cols])
-                .map_err(|e| e.to_string())?;
-            picked.clear();
-            picked.extend(accel.chunks_exact(cols).map(|row| row[*column]));
-            let mut y = vec![0.0; decimator.output_len(n)];
-            let m = decimator
-                .process(picked, &mut y)
-                .map_err(|e| e.to_string())?;
-            y.truncate(m);
-            let mut d = vec![0.0; levels * m];
-            let mut t = vec![0.0; levels * m];
-            let mut r = vec![false; m];
-            cascade
-                .process(&y, &mut d, &mut t, &mut r)
-                .map_err(|e| e.to_string())?;
-            Ok((y, d, t, r, m))
-        });
-        let (y, d, t, r, m) = result.map_err(PyValueError::new_err)?;
-        let shape2 = |v: Vec<f64>| {
-            Array2::from_shape_vec((levels, m), v).map_err(|e| PyValueError::new_err(e.to_string()))
+        let (inner, out) = (&mut self.inner, &mut self.out);
+        let m = py.detach(|| inner.process(c, out)).map_err(engine_err)?;
+        let levels = self.inner.levels();
+        let shape2 = |v: &[f64]| {
+            Array2::from_shape_vec((levels, m), v[..levels * m].to_vec())
+                .map_err(|e| PyValueError::new_err(e.to_string()))
         };
+        let o = &self.out;
         Ok((
-            y.into_pyarray(py),
-            shape2(d)?.into_pyarray(py),
-            shape2(t)?.into_pyarray(py),
-            r.into_pyarray(py),
+            PyArray1::from_slice(py, &o.acceleration[0][..m]),
+            shape2(&o.details[0])?.into_pyarray(py),
+            shape2(&o.thresholded[0])?.into_pyarray(py),
+            PyArray1::from_slice(py, &o.replaced[0][..m]),
         ))
     }
 
     /// Back to the state of a new chain (decimator and cascade history; ingest counters).
     fn reset(&mut self) {
-        self.decimator.reset();
-        self.cascade.reset();
-        self.converter.reset_counters();
+        self.inner.reset();
+        self.inner.reset_counters();
     }
 
     /// Group delay of the decimator, in output samples.
     #[getter]
     fn decimator_delay(&self) -> f64 {
-        self.decimator.delay()
+        self.inner.decimator_delay()
     }
 
     /// Per level, the cascade's delay against pywt.swt, in output samples.
     #[getter]
     fn delays(&self) -> Vec<usize> {
-        self.cascade.delays()
+        self.inner.cascade_delays()
+    }
+
+    /// Input rate, Hz (the calibration's).
+    #[getter]
+    fn fs_in(&self) -> f64 {
+        self.inner.fs_in()
+    }
+
+    /// Decimated rate, Hz.
+    #[getter]
+    fn fs_out(&self) -> f64 {
+        self.inner.fs_out()
+    }
+
+    /// Factor from m/s^2 to the cascade's input unit.
+    #[getter]
+    fn input_scale(&self) -> f64 {
+        self.inner.input_scale()
     }
 
     /// Samples the decimator held because the converter gave NaN (an invalid sample).
     #[getter]
     fn replaced(&self) -> u64 {
-        self.decimator.replaced()
+        self.inner.replaced()
     }
 
     /// Input samples converted so far.
     #[getter]
     fn samples(&self) -> u64 {
-        self.converter.samples()
+        self.inner.converter().samples()
     }
 }
 

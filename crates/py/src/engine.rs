@@ -10,43 +10,18 @@ use std::time::Duration;
 
 use numpy::ndarray::{Array2, Array3};
 use numpy::IntoPyArray;
-use pyo3::create_exception;
-use pyo3::exceptions::{PyException, PyOSError, PyRuntimeError, PyValueError};
+use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyTuple};
 
 use railfbg_engine::{
-    Counters, Engine as RsEngine, EngineConfig, EngineError as RsError, EngineHandle, EngineInfo,
-    FeatureBlock, MalformedCause, Next, Pace, Recorder as RsRecorder, RecorderConfig, Source,
+    ChainConfig, Counters, Engine as RsEngine, EngineConfig, EngineError as RsError, EngineHandle,
+    EngineInfo, FeatureBlock, MalformedCause, Next, Pace, Recorder as RsRecorder, RecorderConfig,
+    Source,
 };
-use railfbg_ingest::{Calibration, IngestError};
+use railfbg_ingest::Calibration;
 
-create_exception!(
-    _core,
-    EndOfStream,
-    PyException,
-    "The engine's stream has ended and every block has been handed out."
-);
-create_exception!(
-    _core,
-    EngineError,
-    PyRuntimeError,
-    "An engine thread failed (the message says which and why)."
-);
-
-fn to_py(e: RsError) -> PyErr {
-    match &e {
-        RsError::Config { .. } | RsError::Decimate(_) | RsError::Wavelet(_) | RsError::Ring(_) => {
-            PyValueError::new_err(e.to_string())
-        }
-        RsError::Bind { .. } | RsError::Io { .. } => PyOSError::new_err(e.to_string()),
-        RsError::Ingest { source, .. } => match source {
-            IngestError::Io { .. } => PyOSError::new_err(e.to_string()),
-            _ => PyValueError::new_err(e.to_string()),
-        },
-        RsError::Thread { .. } => EngineError::new_err(e.to_string()),
-    }
-}
+use crate::errors::{engine_err as to_py, ingest_err_in, EndOfStream, EngineError};
 
 fn poisoned() -> PyErr {
     EngineError::new_err("engine state poisoned by an earlier panic")
@@ -91,15 +66,16 @@ fn counters_to_py<'py>(py: Python<'py>, c: &Counters) -> PyResult<Bound<'py, PyD
 
 fn info_to_py<'py>(py: Python<'py>, i: &EngineInfo) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
-    d.set_item("fs_in", i.fs_in_hz)?;
-    d.set_item("fs_out", i.fs_out_hz)?;
+    d.set_item("fs_in", i.fs_in)?;
+    d.set_item("fs_out", i.fs_out)?;
     d.set_item("columns", i.columns)?;
     d.set_item("n_channels", i.n_channels)?;
     d.set_item("levels", i.levels)?;
-    d.set_item("block", i.block_samples)?;
+    d.set_item("block_samples", i.block_samples)?;
     d.set_item("decimator_delay", i.decimator_delay)?;
     d.set_item("cascade_delays", i.cascade_delays.clone())?;
     d.set_item("thresholds", i.thresholds.clone())?;
+    d.set_item("input_scale", i.input_scale)?;
     d.set_item("local_addr", i.local_addr.map(|a| a.to_string()))?;
     Ok(d)
 }
@@ -145,9 +121,10 @@ pub struct Engine {
 #[pymethods]
 impl Engine {
     #[new]
-    #[pyo3(signature = (source, calibration_json, pace = "max", fs_out = 1e3, block = 100,
-        wavelet = "db3", levels = 4, thresholds = None, queue_depth = 64, jitter_depth = 16,
-        ring_samples = None, recv_buffer_bytes = None, max_gap_samples = None))]
+    #[pyo3(signature = (source, calibration_json, pace = "max", fs_out = 1e3,
+        block_samples = 100, wavelet = "db3", levels = 4, thresholds = None, input_scale = 1.0,
+        queue_blocks = 64, jitter_datagrams = 16, ring_samples = None, recv_buffer_bytes = None,
+        max_gap_samples = None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -155,27 +132,31 @@ impl Engine {
         calibration_json: &str,
         pace: &str,
         fs_out: f64,
-        block: usize,
+        block_samples: usize,
         wavelet: &str,
         levels: usize,
         thresholds: Option<Vec<f64>>,
-        queue_depth: usize,
-        jitter_depth: usize,
+        input_scale: f64,
+        queue_blocks: usize,
+        jitter_datagrams: usize,
         ring_samples: Option<usize>,
         recv_buffer_bytes: Option<usize>,
         max_gap_samples: Option<u64>,
     ) -> PyResult<Self> {
         let cal = Calibration::from_json(calibration_json)
-            .map_err(|e| PyValueError::new_err(format!("calibration: {e}")))?;
+            .map_err(|e| ingest_err_in("calibration", e))?;
         let mut cfg = EngineConfig::new(Source::parse(source).map_err(to_py)?, cal);
         cfg.pace = Pace::parse(pace).map_err(to_py)?;
-        cfg.fs_out_hz = fs_out;
-        cfg.block_samples = block;
-        cfg.wavelet = wavelet.to_string();
-        cfg.levels = levels;
-        cfg.thresholds = thresholds;
-        cfg.queue_blocks = queue_depth;
-        cfg.jitter_datagrams = jitter_depth;
+        cfg.chain = ChainConfig {
+            fs_out,
+            wavelet: wavelet.to_string(),
+            levels,
+            thresholds,
+            input_scale,
+        };
+        cfg.block_samples = block_samples;
+        cfg.queue_blocks = queue_blocks;
+        cfg.jitter_datagrams = jitter_datagrams;
         if let Some(r) = ring_samples {
             cfg.ring_samples = r;
         }
@@ -276,13 +257,13 @@ pub struct Recorder {
 #[pymethods]
 impl Recorder {
     #[new]
-    #[pyo3(signature = (source, path, jitter_depth = 16, queue_datagrams = 4096,
+    #[pyo3(signature = (source, path, jitter_datagrams = 16, queue_datagrams = 4096,
         recv_buffer_bytes = 32 << 20))]
     fn new(
         py: Python<'_>,
         source: &str,
         path: std::path::PathBuf,
-        jitter_depth: usize,
+        jitter_datagrams: usize,
         queue_datagrams: usize,
         recv_buffer_bytes: usize,
     ) -> PyResult<Self> {
@@ -295,7 +276,7 @@ impl Recorder {
             }
         };
         let mut cfg = RecorderConfig::new(addr, path);
-        cfg.jitter_datagrams = jitter_depth;
+        cfg.jitter_datagrams = jitter_datagrams;
         cfg.queue_datagrams = queue_datagrams;
         cfg.recv_buffer_bytes = recv_buffer_bytes;
         let r = py.detach(|| RsRecorder::start(cfg)).map_err(to_py)?;
@@ -333,9 +314,6 @@ impl Recorder {
 
 /// Add the engine classes to the module.
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    let py = m.py();
-    m.add("EndOfStream", py.get_type::<EndOfStream>())?;
-    m.add("EngineError", py.get_type::<EngineError>())?;
     m.add_class::<Engine>()?;
     m.add_class::<Recorder>()?;
     Ok(())

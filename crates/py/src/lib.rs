@@ -8,12 +8,14 @@ use pyo3::prelude::*;
 
 mod dsp;
 mod engine;
+mod errors;
 mod ingest;
 
 /// The compiled core of railfbg.
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    errors::register(m)?;
     ingest::register(m)?;
     dsp::register(m)?;
     engine::register(m)?;

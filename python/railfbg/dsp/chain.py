@@ -1,4 +1,8 @@
-"""ingest -> decimate -> cascade in one call, with the GIL released."""
+"""ingest -> decimate -> input scale -> cascade in one call, with the GIL released.
+
+The Rust side is the engine crate's ``Chain``, the very composition the engine's DSP thread runs
+(crates/engine/src/chain.rs), so a block through this and a column of a feature block agree.
+"""
 
 from __future__ import annotations
 
@@ -25,7 +29,8 @@ class ChainBlock:
 
     Attributes:
         acceleration: float64[m], the decimated acceleration column, m/s^2, at ``fs_out``.
-        cascade: the :class:`CascadeBlock` of ``acceleration`` (columns are its samples).
+        cascade: the :class:`CascadeBlock` of ``acceleration * input_scale`` (columns are its
+            samples).
     """
 
     acceleration: FloatArray
@@ -33,15 +38,22 @@ class ChainBlock:
 
 
 class Chain:
-    """Photodiode counts -> acceleration (one column) -> :class:`Decimator` ->
-    :class:`WaveletCascade`, all in Rust in one call per block.
+    """Photodiode counts -> acceleration (one column) -> :class:`Decimator` -> ``x *
+    input_scale`` -> :class:`WaveletCascade`, all in Rust in one call per block.
 
     Args:
-        calibration: a ``railfbg.ingest.Calibration`` (anything with ``to_json()``) or its JSON.
+        calibration: a ``railfbg.ingest.Calibration`` (anything with ``to_json()``) or its JSON;
+            its ``sample_rate_hz`` is the input rate.
         column: acceleration column, ``3 * set + axis`` (axis 0, 1, 2 = x, y, z); default 2,
             set 0's z (vertical).
-        fs_in: counts sample rate, Hz. fs_out: decimated rate, Hz.
-        wavelet, levels, thresholds: as :class:`WaveletCascade` (thresholds in m/s^2 here).
+        fs_out: decimated rate, Hz.
+        wavelet, levels, thresholds: as :class:`WaveletCascade` (thresholds in the cascade
+            input's unit, m/s^2 times ``input_scale``).
+        input_scale: factor applied to the decimated acceleration before the cascade only (a
+            detector's ``features.input_scale``); ``acceleration`` stays m/s^2.
+
+    Errors: ``CalibrationError`` for a bad calibration, ``ValueError`` for a column, rate,
+    wavelet, level count or scale the chain cannot run (the message names it).
 
     Invalid samples from ingest (NaN) are held at the last valid value by the decimator and
     counted in ``replaced``. Same output for any chunking of the counts.
@@ -51,21 +63,21 @@ class Chain:
         self,
         calibration: _HasJson | str,
         column: int = 2,
-        fs_in: float = 1e6,
         fs_out: float = 1e3,
         wavelet: str = "db3",
         levels: int = 4,
         thresholds: Sequence[float] | None = None,
+        input_scale: float = 1.0,
     ) -> None:
         text = calibration if isinstance(calibration, str) else calibration.to_json()
         self._inner = _core.Chain(
             text,
             int(column),
-            float(fs_in),
             float(fs_out),
             wavelet,
             int(levels),
             None if thresholds is None else [float(t) for t in thresholds],
+            float(input_scale),
         )
 
     def process(self, counts: npt.NDArray[np.uint16]) -> ChainBlock:
@@ -91,6 +103,21 @@ class Chain:
     def delays(self) -> list[int]:
         """Per level, the cascade's delay against pywt.swt, in output samples."""
         return self._inner.delays
+
+    @property
+    def fs_in(self) -> float:
+        """Input (counts) rate, Hz: the calibration's."""
+        return self._inner.fs_in
+
+    @property
+    def fs_out(self) -> float:
+        """Decimated rate, Hz."""
+        return self._inner.fs_out
+
+    @property
+    def input_scale(self) -> float:
+        """Factor from m/s^2 to the cascade's input unit."""
+        return self._inner.input_scale
 
     @property
     def replaced(self) -> int:

@@ -3,8 +3,9 @@
 An acquisition thread reads the interrogator (UDP datagrams, or a capture file at its recorded
 pace or as fast as possible), puts datagrams back in order and pushes photodiode counts into a
 ring; a DSP thread converts them to acceleration, decimates every column (1 MS/s -> 1 kHz by
-default) and runs the wavelet cascade on each, and hands :class:`FeatureBlock` s to Python
-through a bounded queue. Nothing here runs per sample in Python.
+default) and runs the wavelet cascade on each (on the acceleration times ``input_scale``, the
+model's unit), and hands :class:`FeatureBlock` s to Python through a bounded queue. Nothing here
+runs per sample in Python. :meth:`EngineConfig.for_detector` configures it from a model.
 
 Timing: a block's ``t0_ns`` is the time of its first output sample, the first frame's timestamp
 plus ``(m - decimator_delay) / fs_out`` for the block's absolute output sample ``m`` (the
@@ -30,9 +31,19 @@ import numpy as np
 import numpy.typing as npt
 
 from railfbg import _core
+from railfbg.errors import EndOfStream, EngineError, RailfbgError
 
-EndOfStream = _core.EndOfStream
-EngineError = _core.EngineError
+__all__ = [
+    "MALFORMED_CAUSES",
+    "EndOfStream",
+    "Engine",
+    "EngineConfig",
+    "EngineCounters",
+    "EngineError",
+    "EngineInfo",
+    "FeatureBlock",
+    "ModelMismatch",
+]
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -45,6 +56,30 @@ class _HasJson(Protocol):
     def to_json(self) -> str: ...
 
 
+class _Features(Protocol):
+    """What :meth:`EngineConfig.for_detector` reads of ``detector.features``."""
+
+    @property
+    def fs(self) -> float: ...
+    @property
+    def wavelet(self) -> str: ...
+    @property
+    def levels(self) -> int: ...
+    @property
+    def thresholds(self) -> tuple[float, ...] | None: ...
+    @property
+    def input_scale(self) -> float: ...
+
+
+class _Detector(Protocol):
+    @property
+    def features(self) -> _Features: ...
+
+
+class ModelMismatch(RailfbgError, ValueError):
+    """A detector model the engine cannot serve (its rate, wavelet or levels); one line."""
+
+
 @dataclass(frozen=True)
 class EngineConfig:
     """What an :class:`Engine` runs on. Values are checked here (and again in Rust).
@@ -54,10 +89,14 @@ class EngineConfig:
         calibration: a ``railfbg.ingest.Calibration`` (anything with ``to_json()``) or its JSON.
         pace: for a capture, ``"recorded"`` (frame timestamps) or ``"max"`` (as fast as the DSP
             goes, losing nothing: the reader and the DSP wait instead of dropping).
-        fs_out_hz: decimated rate, Hz.
+        fs_out: decimated rate, Hz.
         block_samples: output samples per :class:`FeatureBlock` (100 = 0.1 s at 1 kHz).
         wavelet, levels: the cascade (``"db3"``, 4).
-        thresholds_ms2: per-level hard thresholds, m/s^2; None = the paper's sigmoid.
+        thresholds: per-level hard thresholds in the cascade input's unit (m/s^2 times
+            ``input_scale``); None = the paper's sigmoid.
+        input_scale: factor applied to the decimated acceleration before the cascade only
+            (a model's ``features.input_scale``, e.g. 1/9.80665 for a model in g): a block's
+            ``acceleration`` stays m/s^2, its ``details`` are of ``acceleration * input_scale``.
         queue_blocks: blocks queued for Python before blocks are dropped (counted).
         jitter_datagrams: early datagrams the jitter buffer holds before giving up on a missing
             one (about 4 ms at 1 MS/s in 256-sample datagrams for the default 16).
@@ -71,11 +110,12 @@ class EngineConfig:
     source: str
     calibration: _HasJson | str
     pace: Literal["recorded", "max"] = "max"
-    fs_out_hz: float = 1e3
+    fs_out: float = 1e3
     block_samples: int = 100
     wavelet: str = "db3"
     levels: int = 4
-    thresholds_ms2: Sequence[float] | None = None
+    thresholds: Sequence[float] | None = None
+    input_scale: float = 1.0
     queue_blocks: int = 64
     jitter_datagrams: int = 16
     ring_samples: int | None = None
@@ -88,17 +128,19 @@ class EngineConfig:
             raise ValueError("EngineConfig.source: empty (udp://host:port or a capture path)")
         if self.pace not in ("recorded", "max"):
             raise ValueError(f"EngineConfig.pace: {self.pace!r}, expected 'recorded' or 'max'")
-        if not (math.isfinite(self.fs_out_hz) and self.fs_out_hz > 0):
-            raise ValueError(f"EngineConfig.fs_out_hz: {self.fs_out_hz} must be positive")
+        if not (math.isfinite(self.fs_out) and self.fs_out > 0):
+            raise ValueError(f"EngineConfig.fs_out: {self.fs_out} must be positive")
+        if not (math.isfinite(self.input_scale) and self.input_scale > 0):
+            raise ValueError(f"EngineConfig.input_scale: {self.input_scale} must be positive")
         for name in ("block_samples", "levels", "queue_blocks", "jitter_datagrams"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"EngineConfig.{name}: {v!r} must be an integer >= 1")
-        if self.thresholds_ms2 is not None:
-            t = list(self.thresholds_ms2)
+        if self.thresholds is not None:
+            t = list(self.thresholds)
             if len(t) != self.levels or not all(math.isfinite(x) and x >= 0 for x in t):
                 raise ValueError(
-                    f"EngineConfig.thresholds_ms2: {t!r} must be {self.levels} finite values >= 0"
+                    f"EngineConfig.thresholds: {t!r} must be {self.levels} finite values >= 0"
                 )
         for name in ("ring_samples", "max_gap_samples"):
             v = getattr(self, name)
@@ -111,6 +153,52 @@ class EngineConfig:
         c = self.calibration
         return c if isinstance(c, str) else c.to_json()
 
+    @classmethod
+    def for_detector(
+        cls,
+        detector: _Detector,
+        *,
+        source: str,
+        calibration: _HasJson | str,
+        model: str = "model",
+        **kw: Any,
+    ) -> EngineConfig:
+        """The engine that feeds ``detector``'s back end: rate, wavelet, levels, thresholds and
+        input scale from ``detector.features``; ``kw`` are the other fields (pace, block size,
+        queues). ``model`` names the model in errors.
+
+        Raises :class:`ModelMismatch` (one line naming the model and what) when the engine
+        cannot serve the model: a rate above the interrogator's or one the decimator cannot
+        reach (not ``fs_in * up / down`` with ``up <= 1000``), a wavelet the engine does not
+        have, levels out of range; a bad calibration raises ``CalibrationError``.
+        """
+        f = detector.features
+        cal_json = calibration if isinstance(calibration, str) else calibration.to_json()
+        fs_in = float(_core.calibration_layout(cal_json)["sample_rate_hz"])
+        if f.fs > fs_in:
+            raise ModelMismatch(
+                f"{model}: the model runs at {f.fs:g} Hz, above the interrogator's {fs_in:g} Hz"
+            )
+        for what, build in (
+            ("rate", lambda: _core.Decimator(fs_in, float(f.fs))),
+            ("cascade", lambda: _core.WaveletCascade(f.wavelet, int(f.levels))),
+        ):
+            try:
+                build()
+            except ValueError as exc:
+                raise ModelMismatch(f"{model}: the engine cannot serve its {what}: {exc}") from None
+        thresholds = None if f.thresholds is None else tuple(float(t) for t in f.thresholds)
+        return cls(
+            source=source,
+            calibration=calibration,
+            fs_out=float(f.fs),
+            wavelet=f.wavelet,
+            levels=int(f.levels),
+            thresholds=thresholds,
+            input_scale=float(f.input_scale),
+            **kw,
+        )
+
 
 @dataclass(frozen=True)
 class FeatureBlock:
@@ -121,7 +209,8 @@ class FeatureBlock:
         t0_ns: time of the first output sample, ns since the Unix epoch (decimator delay out).
         first_sample: its output-sample index since the stream (or its last restart) began.
         acceleration: float64[n, columns], decimated acceleration, m/s^2 (set 0 x, y, z, ...).
-        details: float64[columns, levels, n], cascade details d_j (row j-1), m/s^2.
+        details: float64[columns, levels, n], cascade details d_j (row j-1) of the acceleration
+            times the engine's ``input_scale`` (m/s^2 when it is 1); column k from sample k.
         thresholded: float64[columns, levels, n], |d_j| where |d_j| >= T(j), else 0.
         valid: bool[n, columns], False where the output's decimation filter saw an invalid
             input sample (converter NaN or gap fill).
@@ -187,8 +276,10 @@ class EngineCounters:
 class EngineInfo:
     """Figures fixed when the engine starts."""
 
-    fs_in_hz: float
-    fs_out_hz: float
+    fs_in: float
+    """Input (interrogator) rate, Hz."""
+    fs_out: float
+    """Decimated rate, Hz."""
     columns: int
     n_channels: int
     levels: int
@@ -197,7 +288,10 @@ class EngineInfo:
     """Decimator group delay, output samples."""
     cascade_delays: list[int]
     """Per level, the cascade's delay against pywt.swt, output samples."""
-    thresholds_ms2: list[float]
+    thresholds: list[float]
+    """Per level, in the cascade input's unit (m/s^2 times ``input_scale``)."""
+    input_scale: float
+    """Factor from m/s^2 to the cascade input's unit."""
     local_addr: str | None
     """The bound ``host:port`` for a UDP source."""
 
@@ -212,33 +306,35 @@ class Engine:
 
     def __init__(self, config: EngineConfig) -> None:
         self.config = config
-        t = config.thresholds_ms2
+        t = config.thresholds
         self._inner = _core.Engine(
             str(config.source),
             config.calibration_json(),
             pace=config.pace,
-            fs_out=float(config.fs_out_hz),
-            block=config.block_samples,
+            fs_out=float(config.fs_out),
+            block_samples=config.block_samples,
             wavelet=config.wavelet,
             levels=config.levels,
             thresholds=None if t is None else [float(x) for x in t],
-            queue_depth=config.queue_blocks,
-            jitter_depth=config.jitter_datagrams,
+            input_scale=float(config.input_scale),
+            queue_blocks=config.queue_blocks,
+            jitter_datagrams=config.jitter_datagrams,
             ring_samples=config.ring_samples,
             recv_buffer_bytes=config.recv_buffer_bytes,
             max_gap_samples=config.max_gap_samples,
         )
         i = self._inner.info()
         self.info = EngineInfo(
-            fs_in_hz=float(i["fs_in"]),
-            fs_out_hz=float(i["fs_out"]),
+            fs_in=float(i["fs_in"]),
+            fs_out=float(i["fs_out"]),
             columns=int(i["columns"]),
             n_channels=int(i["n_channels"]),
             levels=int(i["levels"]),
-            block_samples=int(i["block"]),
+            block_samples=int(i["block_samples"]),
             decimator_delay=float(i["decimator_delay"]),
             cascade_delays=[int(x) for x in i["cascade_delays"]],
-            thresholds_ms2=[float(x) for x in i["thresholds"]],
+            thresholds=[float(x) for x in i["thresholds"]],
+            input_scale=float(i["input_scale"]),
             local_addr=i["local_addr"],
         )
 

@@ -42,7 +42,7 @@ def record(
 ) -> RecordResult:
     """Record ``source`` (``udp://host:port``) into ``path`` for ``seconds`` (None: until
     KeyboardInterrupt). ``on_start``, if given, is called with the bound ``host:port``."""
-    rec = _core.Recorder(source, str(path), jitter_depth=jitter_datagrams)
+    rec = _core.Recorder(source, str(path), jitter_datagrams=jitter_datagrams)
     if on_start is not None:
         on_start(rec.local_addr)
     t0 = time.monotonic()

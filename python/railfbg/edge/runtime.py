@@ -83,11 +83,12 @@ class Runtime:
         except FileNotFoundError:
             raise ValueError(f"{ic.calibration}: no such calibration file") from None
         detector, version = load_detector(config.detector.model)
-        self.engine_config = EngineConfig(
+        self.engine_config = EngineConfig.for_detector(
+            detector,
             source=ic.source,
             calibration=cal,
+            model=str(config.detector.model),
             pace="recorded" if ic.pace == "recorded" else "max",
-            fs_out_hz=detector.features.fs,
             block_samples=ic.block_samples,
             queue_blocks=ic.queue_blocks,
             jitter_datagrams=ic.jitter_datagrams,

@@ -136,7 +136,7 @@ class CaptureReader:
             raise ValueError(f"max_samples must be at least 1, not {max_samples}")
         self.path = str(path)
         self.max_samples = max_samples
-        self._inner = _core.CaptureReaderPy(self.path, on_error)
+        self._inner = _core.CaptureReader(self.path, on_error)
 
     @property
     def layout(self) -> dict[str, Any] | None:
@@ -206,7 +206,7 @@ class CaptureWriter:
         self.path = str(path)
         self.layout = layout
         self._next_t0: int | None = None
-        self._inner = _core.CaptureWriterPy(
+        self._inner = _core.CaptureWriter(
             self.path, layout, time.time_ns() if created_ns is None else created_ns
         )
 

@@ -21,7 +21,7 @@ class Converter:
 
     def __init__(self, calibration: Calibration) -> None:
         self.calibration = calibration
-        self._inner = _core.ConverterPy(calibration.to_json())
+        self._inner = _core.Converter(calibration.to_json())
 
     @property
     def n_channels(self) -> int:

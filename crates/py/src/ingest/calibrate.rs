@@ -16,7 +16,9 @@ type PolyFitPy<'py> = (Bound<'py, PyArray1<f64>>, f64, (f64, f64));
 /// (S float64[3, 3], rms float64[3]).
 type SensitivityFitPy<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>);
 /// Counts to Bragg shift, strain or acceleration, built from calibration JSON.
-#[pyclass(module = "railfbg._core")]
+///
+/// Named `Converter` in Python (this name keeps it apart from the Rust type it wraps).
+#[pyclass(module = "railfbg._core", name = "Converter")]
 pub struct ConverterPy {
     inner: Converter,
 }

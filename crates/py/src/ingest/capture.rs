@@ -85,7 +85,9 @@ fn decode_frame<'py>(py: Python<'py>, data: &[u8]) -> PyResult<DecodedFrame<'py>
 }
 
 /// Writes a capture file frame by frame.
-#[pyclass(module = "railfbg._core")]
+///
+/// Named `CaptureWriter` in Python (this name keeps it apart from the Rust type it wraps).
+#[pyclass(module = "railfbg._core", name = "CaptureWriter")]
 pub struct CaptureWriterPy {
     inner: Option<CaptureWriter<File>>,
     path: String,
@@ -156,7 +158,9 @@ impl CaptureWriterPy {
 }
 
 /// Streams a capture file in blocks of whole frames; memory is one block whatever the file size.
-#[pyclass(module = "railfbg._core")]
+///
+/// Named `CaptureReader` in Python (this name keeps it apart from the Rust type it wraps).
+#[pyclass(module = "railfbg._core", name = "CaptureReader")]
 pub struct CaptureReaderPy {
     inner: CaptureReader<std::io::BufReader<File>>,
     pending: Option<IngestError>,

@@ -5,38 +5,15 @@ mod capture;
 mod synth;
 
 use numpy::{PyReadonlyArray2, PyUntypedArrayMethods};
-use pyo3::create_exception;
-use pyo3::exceptions::{PyOSError, PyValueError};
+use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
 use railfbg_ingest::frame::{self, Axis, GratingEntry, StreamLayout};
-use railfbg_ingest::IngestError;
 
-create_exception!(
-    _core,
-    FrameError,
-    PyValueError,
-    "A damaged, truncated or malformed frame or capture file."
-);
-create_exception!(
-    _core,
-    CalibrationError,
-    PyValueError,
-    "An invalid calibration (the message names the field)."
-);
-
-/// Every Rust error becomes a Python exception with the Rust message.
-pub(crate) fn to_py(err: IngestError) -> PyErr {
-    match err {
-        IngestError::Io { .. } => PyOSError::new_err(err.to_string()),
-        IngestError::Calibration { .. } | IngestError::Json(_) => {
-            CalibrationError::new_err(err.to_string())
-        }
-        IngestError::Shape(_) | IngestError::Fit(_) => PyValueError::new_err(err.to_string()),
-        _ => FrameError::new_err(err.to_string()),
-    }
-}
+/// Every Rust error becomes a Python exception with the Rust message (see crate::errors).
+pub(crate) use crate::errors::ingest_err as to_py;
+pub(crate) use crate::errors::FrameError;
 
 fn contiguous_u16<'a>(
     counts: &'a PyReadonlyArray2<'_, u16>,
@@ -100,9 +77,6 @@ fn layout_to_py<'py>(py: Python<'py>, l: &StreamLayout) -> PyResult<Bound<'py, P
 
 /// Add the ingest classes and functions to the module.
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    let py = m.py();
-    m.add("FrameError", py.get_type::<FrameError>())?;
-    m.add("CalibrationError", py.get_type::<CalibrationError>())?;
     m.add("FRAME_VERSION", frame::VERSION)?;
     m.add("CAPTURE_VERSION", railfbg_ingest::capture::FILE_VERSION)?;
     capture::register(m)?;
