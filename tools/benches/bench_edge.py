@@ -62,7 +62,7 @@ def free_port() -> int:
 
 def live(
     trip: Trip, work: Path, **faults: float
-) -> tuple[Runtime, object, dict[str, float], object]:
+) -> tuple[Runtime, object, dict[str, float], object, float]:
     model = InterrogatorModel(seed=trip.interrogator_seed)
     cal = work / "cal.json"
     model.calibration().save(cal)
@@ -103,17 +103,21 @@ def live(
 
     th = threading.Thread(target=player, daemon=True)
     th.start()
+    # The car's Python side (pipeline, both detectors, alerts into the outbox) runs in this
+    # thread: its CPU time, with the engine's threads', is what the car spends on the trip.
+    cpu0 = time.thread_time()
     report = rt.run(drain_s=10.0)
+    consumer_cpu = time.thread_time() - cpu0
     th.join(30)
     time.sleep(0.3)
     collector.close()
-    return rt, report, acked, out.get("report")
+    return rt, report, acked, out.get("report"), consumer_cpu
 
 
 def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="bench-edge-"))
     trip = break_trip(LENGTH)
-    rt, report, acked, played = live(trip, work)
+    rt, report, acked, played, consumer_cpu = live(trip, work)
     t0 = played.t0_ns / 1e9  # type: ignore[attr-defined]
     lat, final_lat = [], []
     found = early_sent = 0
@@ -158,11 +162,16 @@ def main() -> None:
     dur = played.samples / played.sample_rate_hz  # type: ignore[attr-defined]
     row("edge: engine CPU during the live trip", 100.0 * cpu / dur, "% of a core", goal="<= 25",
         larger=False)  # fmt: skip
+    boxes = len(rt.pipeline.columns)
+    row("edge: car CPU per axle box (engine threads + pipeline thread)",
+        100.0 * (cpu + consumer_cpu) / boxes / dur, "% of a core", larger=False)  # fmt: skip
+    row("edge: pipeline thread CPU per axle box (detector, alerts)",
+        100.0 * consumer_cpu / boxes / dur, "% of a core", larger=False)  # fmt: skip
 
     replay(work)
 
     # Faults: 1 % each of loss, reordering, duplication.
-    _, rep2, _, played2 = live(trip, work, loss=0.01, reorder=0.01, duplicate=0.01)
+    _, rep2, _, played2, _ = live(trip, work, loss=0.01, reorder=0.01, duplicate=0.01)
     e2 = rep2.engine  # type: ignore[attr-defined]
     pr = played2
     counted = (
