@@ -19,6 +19,7 @@ from railfbg.alerts.link import LinkConfig
 from railfbg.alerts.store import HistoryFilter
 from railfbg.detect.config import FeatureConfig
 from railfbg.detect.detector import Detector
+from railfbg.dsp import WaveletCascade
 from railfbg.edge.config import (
     AlertsSection,
     ConfigError,
@@ -121,13 +122,21 @@ class _AlwaysBreak:
 
 
 def _blocks(left: np.ndarray, right: np.ndarray, n: int = 20) -> list[FeatureBlock]:
+    """Engine-like blocks at 1 kHz: the two vertical columns and their db3 cascade (input scale
+    1, the default FeatureConfig's), computed by the same streaming cascade the engine runs."""
     acc = np.zeros((left.size, 6))
     acc[:, 2], acc[:, 5] = left, right
-    z = np.zeros((6, 4, n))
-    return [
-        FeatureBlock(i // n, 10**18 + i * 10**6, i, acc[i : i + n], z, z, np.ones((n, 6), bool))
-        for i in range(0, left.size, n)
-    ]
+    cascades = [WaveletCascade("db3", 4) for _ in range(6)]
+    out = []
+    for i in range(0, left.size, n):
+        a = acc[i : i + n]
+        det = np.stack(
+            [c.process(np.ascontiguousarray(a[:, k])).details for k, c in enumerate(cascades)]
+        )
+        out.append(
+            FeatureBlock(i // n, 10**18 + i * 10**6, i, a, det, det, np.ones((a.shape[0], 6), bool))
+        )
+    return out
 
 
 def test_an_event_on_both_rails_at_once_is_a_feature_and_one_rail_is_reported() -> None:
@@ -141,7 +150,7 @@ def test_an_event_on_both_rails_at_once_is_a_feature_and_one_rail_is_reported() 
     right[5000] += 6.0
     left[5002] += 0.5  # felt through the axle, 12x weaker: not a pair
     p = Pipeline(
-        det, fleet="f", vehicle="v", fs_hz=1000.0, columns={"left": 2, "right": 5},
+        det, fleet="f", vehicle="v", columns={"left": 2, "right": 5},
         odometry=FixedSpeed(10.0),
     )  # fmt: skip
     found = []
@@ -154,7 +163,7 @@ def test_an_event_on_both_rails_at_once_is_a_feature_and_one_rail_is_reported() 
     assert p.stats["left"].paired == 1 and p.stats["right"].paired == 1
     # Without pairing every impact is reported.
     q = Pipeline(
-        det, fleet="f", vehicle="v", fs_hz=1000.0, columns={"left": 2, "right": 5},
+        det, fleet="f", vehicle="v", columns={"left": 2, "right": 5},
         odometry=FixedSpeed(10.0), pair_ratio=0.0,
     )  # fmt: skip
     n = sum(len(q.process(b)) for b in _blocks(left, right)) + len(q.flush())
@@ -184,7 +193,7 @@ def test_early_alerts_are_sent_at_once_and_concluded_once() -> None:
     left[6000] += 5.0
     right[6002] += 4.5  # a joint across both rails: no early alert, and no final one
     p = Pipeline(
-        det, fleet="f", vehicle="v", fs_hz=1000.0, columns={"left": 2, "right": 5},
+        det, fleet="f", vehicle="v", columns={"left": 2, "right": 5},
         odometry=FixedSpeed(10.0),
     )  # fmt: skip
     found: list[tuple[int, object]] = []

@@ -1,10 +1,16 @@
 """Feature blocks in, alerts out: the detector on each axle box, stamped with odometry.
 
 This is the edge's decision core, without threads or sockets: :class:`Pipeline` takes the
-engine's :class:`FeatureBlock` s and an :class:`Odometry`, runs one detector stream per side on
-the vertical acceleration, and turns every event into an :class:`Alert` with its absolute time,
-its odometer position, the speed, and an excerpt of the acceleration around it. ``railfbg run``,
-``railfbg replay`` and ``railfbg demo`` all drive this same object.
+engine's :class:`FeatureBlock` s and an :class:`Odometry`, feeds each side's vertical column
+straight into a detector back end (``Detector.backend()``: the engine has already decimated to
+the model's rate and run the model's cascade on ``acceleration * input_scale``, see
+``EngineConfig.for_detector``, so nothing is computed twice), and turns every event into an
+:class:`Alert` with its absolute time, its odometer position, the speed, and an excerpt of the
+acceleration (m/s^2) around it. ``railfbg run``, ``railfbg replay`` and ``railfbg demo`` all
+drive this same object. Its events are the offline detector's on the same decimated
+acceleration, bit for bit (tests/test_edge_chain.py), except within the cascade's lag of the end
+of a stream: the car ends a stream without the zero tail an offline run flushes its cascade
+with.
 
 Early alerts: with a detector that has an early network, a candidate whose first 20 ms after its
 impact look like a break is sent at once as an alert of stage "early" (unless the other rail has
@@ -27,7 +33,8 @@ import numpy as np
 import numpy.typing as npt
 
 from railfbg.alerts.schema import Alert, Excerpt
-from railfbg.detect.detector import DEFAULT_MODEL, Detector, DetectorStream
+from railfbg.detect.backend import DetectorBackend
+from railfbg.detect.detector import DEFAULT_MODEL, Detector
 from railfbg.detect.events import Event
 from railfbg.edge.engine import FeatureBlock
 
@@ -155,7 +162,11 @@ def model_version(path: Path) -> str:
 
 
 class Pipeline:
-    """One detector stream per side over the engine's blocks (see the module doc)."""
+    """One detector back end per side over the engine's blocks (see the module doc).
+
+    ``fs`` is the blocks' rate in Hz; it must be the model's (``detector.features.fs``, the
+    default), as must the blocks' cascade levels.
+    """
 
     def __init__(
         self,
@@ -163,8 +174,8 @@ class Pipeline:
         *,
         fleet: str,
         vehicle: str,
-        fs_hz: float,
         columns: dict[str, int],
+        fs: float | None = None,
         odometry: Odometry | None = None,
         model_version: str = "unknown",
         excerpt_s: float = 0.5,
@@ -175,10 +186,18 @@ class Pipeline:
     ) -> None:
         if not set(columns) <= set(SIDES) or not columns:
             raise ValueError(f"columns must map some of {SIDES} to engine columns: {columns}")
+        fc = detector.features
+        if fs is not None and float(fs) != fc.fs:
+            raise ValueError(
+                f"blocks at {fs:g} Hz cannot feed a model that runs at {fc.fs:g} Hz "
+                "(configure the engine with EngineConfig.for_detector)"
+            )
         self.detector = detector
         self.fleet = fleet
         self.vehicle = vehicle
-        self.fs = float(fs_hz)
+        self.fs = float(fc.fs)
+        self.input_scale = float(fc.input_scale)
+        self.levels = int(fc.levels)
         self.columns = dict(columns)
         self.odometry = odometry
         self.model_version = model_version
@@ -199,8 +218,8 @@ class Pipeline:
         self._reset_streams()
 
     def _reset_streams(self) -> None:
-        self._streams: dict[str, DetectorStream] = {
-            s: self.detector.stream(self.fs, early=self.early) for s in self.columns
+        self._streams: dict[str, DetectorBackend] = {
+            s: self.detector.backend(early=self.early) for s in self.columns
         }
         # Early alerts sent, by (side, candidate), until their conclusion.
         self._early_sent: dict[tuple[str, int], Alert] = {}
@@ -212,6 +231,11 @@ class Pipeline:
 
     def process(self, block: FeatureBlock) -> list[Detection]:
         """Feed one engine block; returns the detections that closed."""
+        if block.details.ndim != 3 or block.details.shape[1] != self.levels:
+            raise ValueError(
+                f"block {block.index}: details of shape {block.details.shape}, expected "
+                f"(columns, {self.levels}, n) for the model's {self.levels} levels"
+            )
         if block.first_sample == 0 and self._n > 0:
             # The engine restarted its time base (a gap longer than it fills): new streams.
             out = self.flush()
@@ -239,7 +263,10 @@ class Pipeline:
             st.samples += n
             st.invalid += int(n - np.count_nonzero(block.valid[:, col]))
             self._acc[side].extend(a.tolist())
-            new += [(side, e, reported) for e in self._streams[side].process(a, speed, position)]
+            # Model units as the engine made them for its cascade: the same f64 product.
+            x = a * self.input_scale
+            found = self._streams[side].process(x, block.details[col], speed, position)
+            new += [(side, e, reported) for e in found]
         self._n += n
         return out + self._decide(new, reported, final=False)
 

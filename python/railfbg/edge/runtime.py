@@ -115,7 +115,6 @@ class Runtime:
             detector,
             fleet=config.fleet,
             vehicle=config.vehicle,
-            fs_hz=detector.features.fs,
             columns={"left": dc.left_column, "right": dc.right_column},
             odometry=odometry,
             model_version=version,
