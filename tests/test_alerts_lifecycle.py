@@ -101,7 +101,9 @@ def test_stage_and_current_filters(tmp_path: Path) -> None:
     flt = HistoryFilter.from_params({"stage": "early", "current": "true", "vehicle": "v1"})
     assert (flt.stage, flt.current, flt.vehicle) == ("early", True, "v1")
     assert HistoryFilter.from_params({"current": "0"}).current is False
-    assert HistoryFilter.from_params({}).current is False
+    assert HistoryFilter.from_params({}).current is None
+    # current=false: the alerts that no longer stand (as the dashboard's filter has it).
+    assert [a.id for a in store.query(HistoryFilter(current=False))] == ["e1"]
     store.close()
 
 

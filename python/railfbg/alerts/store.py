@@ -17,12 +17,15 @@ import json
 import sqlite3
 import threading
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from railfbg.alerts.schema import KINDS, STAGES, Alert, alert_from_dict
+from railfbg.alerts.history import HistoryFilter
+from railfbg.alerts.schema import Alert, alert_from_dict
+
+__all__ = ["AlertStore", "HistoryFilter", "StoredAlert"]
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS alerts (
@@ -76,106 +79,6 @@ _REVISED_BY = (
 # Only the latest rejections are kept in detail (counts by reason are kept forever in memory and
 # in the stats); a flood of garbage must not fill the server's disk.
 MAX_REJECTED_ROWS = 10_000
-
-
-@dataclass(frozen=True)
-class HistoryFilter:
-    """Which stored alerts to return. Times are UTC ns, positions odometer metres, inclusive."""
-
-    fleet: str | None = None
-    vehicle: str | None = None
-    kind: str | None = None
-    since_ns: int | None = None
-    until_ns: int | None = None
-    from_m: float | None = None
-    to_m: float | None = None
-    limit: int = 10_000
-    stage: str | None = None
-    current: bool = False
-
-    @staticmethod
-    def from_params(params: Mapping[str, str]) -> HistoryFilter:
-        """Parse selector parameters (``vehicle=..;kind=..;since_ns=..``); ValueError names one.
-
-        ``stage`` is one of :data:`~railfbg.alerts.schema.STAGES`; ``current`` is true/false
-        (also 1/0, yes/no): only the alerts that stand now, neither concluded nor withdrawn.
-        """
-        known = {
-            "fleet",
-            "vehicle",
-            "kind",
-            "since_ns",
-            "until_ns",
-            "from_m",
-            "to_m",
-            "limit",
-            "stage",
-            "current",
-        }
-        for k in params:
-            if k not in known and not k.startswith("_"):
-                raise ValueError(f"unknown history parameter {k!r} (known: {sorted(known)})")
-
-        def num(name: str, conv: type[int] | type[float]) -> Any:
-            v = params.get(name)
-            if v is None or v == "":
-                return None
-            try:
-                return conv(v)
-            except ValueError:
-                raise ValueError(f"history parameter {name}={v!r} is not a number") from None
-
-        kind = params.get("kind") or None
-        if kind is not None and kind not in KINDS:
-            raise ValueError(f"history parameter kind={kind!r} is not one of {KINDS}")
-        stage = params.get("stage") or None
-        if stage is not None and stage not in STAGES:
-            raise ValueError(f"history parameter stage={stage!r} is not one of {STAGES}")
-        current_text = (params.get("current") or "false").lower()
-        if current_text not in ("true", "1", "yes", "false", "0", "no"):
-            raise ValueError(f"history parameter current={current_text!r} must be true or false")
-        return HistoryFilter(
-            fleet=params.get("fleet") or None,
-            vehicle=params.get("vehicle") or None,
-            kind=kind,
-            since_ns=num("since_ns", int),
-            until_ns=num("until_ns", int),
-            from_m=num("from_m", float),
-            to_m=num("to_m", float),
-            limit=num("limit", int) or 10_000,
-            stage=stage,
-            current=current_text in ("true", "1", "yes"),
-        )
-
-    def where(self, lifecycle: bool = True) -> tuple[str, list[Any]]:
-        """SQL WHERE clause and its arguments, over ``alerts AS a``.
-
-        ``lifecycle`` False: the table has no stage/revises columns (a file from before schema
-        version 2 opened read-only), so every row is a final alert that nothing revises.
-        """
-        clauses: list[str] = []
-        args: list[Any] = []
-        if self.stage is not None:
-            clauses.append("a.stage = ?" if lifecycle else "'final' = ?")
-            args.append(self.stage)
-        if self.current and lifecycle:
-            clauses.append(
-                "a.stage != 'withdrawn' AND NOT EXISTS (SELECT 1 FROM alerts AS c "
-                "WHERE c.revises = a.id AND +c.fleet = a.fleet AND +c.vehicle = a.vehicle)"
-            )
-        for col, op, val in (
-            ("fleet", "=", self.fleet),
-            ("vehicle", "=", self.vehicle),
-            ("kind", "=", self.kind),
-            ("detected_ns", ">=", self.since_ns),
-            ("detected_ns", "<=", self.until_ns),
-            ("odometer_m", ">=", self.from_m),
-            ("odometer_m", "<=", self.to_m),
-        ):
-            if val is not None:
-                clauses.append(f"a.{col} {op} ?")
-                args.append(val)
-        return (" WHERE " + " AND ".join(clauses)) if clauses else "", args
 
 
 @dataclass(frozen=True)

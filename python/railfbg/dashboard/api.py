@@ -17,6 +17,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from railfbg.alerts.history import HistoryFilter
 from railfbg.alerts.schema import KINDS, STAGES
 from railfbg.dashboard.labels import STATUSES, validate_label
 from railfbg.dashboard.view import AlertRow, FleetView, SiteView, Snapshot
@@ -151,30 +152,29 @@ class AlertQuery:
             raise ApiError(400, f"from_m={q.from_m} is beyond to_m={q.to_m}")
         return q
 
+    def history_filter(self) -> HistoryFilter:
+        """The filters the store has too (fleet, vehicle, kind, stage, current, time and
+        odometer bounds): one set of rules for both (railfbg.alerts.history)."""
+        return HistoryFilter(
+            fleet=self.fleet,
+            vehicle=self.vehicle,
+            kind=self.kind,
+            since_ns=self.since_ns,
+            until_ns=self.until_ns,
+            from_m=self.from_m,
+            to_m=self.to_m,
+            stage=self.stage,
+            current=self.current,
+        )
+
     def matches(self, r: AlertRow, site: SiteView | None, revised_by: str | None = None) -> bool:
-        """Whether alert ``r`` (in ``site``, concluded by ``revised_by``) passes every filter.
+        """Whether alert ``r`` (in ``site``, concluded by ``revised_by``) passes every filter:
+        the store's rules (:meth:`history_filter`), then the dashboard's own (sequence numbers,
+        site confirmation and label).
 
         ``current``: the alert stands now (not concluded by another alert, not withdrawn).
         """
-        if self.fleet is not None and r.fleet != self.fleet:
-            return False
-        if self.vehicle is not None and r.vehicle != self.vehicle:
-            return False
-        if self.kind is not None and r.kind != self.kind:
-            return False
-        if self.stage is not None and r.stage != self.stage:
-            return False
-        if self.current is not None and (
-            (revised_by is None and r.stage != "withdrawn") != self.current
-        ):
-            return False
-        if self.since_ns is not None and r.detected_ns < self.since_ns:
-            return False
-        if self.until_ns is not None and r.detected_ns > self.until_ns:
-            return False
-        if self.from_m is not None and r.odometer_m < self.from_m:
-            return False
-        if self.to_m is not None and r.odometer_m > self.to_m:
+        if not self.history_filter().matches(r, revised_by):
             return False
         if self.before_seq is not None and r.seq >= self.before_seq:
             return False
