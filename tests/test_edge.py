@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -357,6 +358,9 @@ def test_demo_runs_end_to_end(tmp_path: Path) -> None:
     r = _cli("demo", "-o", tmp_path, "--length", "300", timeout=400)
     assert r.returncode in (0, 1), r.stderr
     assert "wayside:" in r.stdout and "crack" in r.stdout
+    # The progress line follows the stream's own samples: it ends at the trip's end, not past.
+    at = [float(m) for m in re.findall(r"\bat +([0-9.]+) m ", r.stdout)]
+    assert at and at == sorted(at) and 250.0 < at[-1] <= 300.0
     assert (tmp_path / "trip.png").stat().st_size > 10_000
     truth = json.loads((tmp_path / "truth.json").read_text())
     assert len(truth["items"]) == 7

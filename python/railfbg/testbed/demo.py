@@ -3,8 +3,12 @@
 simulated trip (wheel/rail simulator, both rails) -> interrogator forward model -> UDP datagrams
 at 1 MS/s on loopback, CAN speed on a python-can virtual bus -> engine (Rust threads) -> detector
 on both axle boxes -> alerts through the durable outbox -> zenoh -> a wayside collector (SQLite).
-Then truth against detections (class, position error, latency from the wheel at the defect to
-the alert stored and acknowledged at the wayside) and plots, in the output folder.
+Then truth against detections (class, position error, latency from the datagram that carried
+the impact to the alert stored and acknowledged at the wayside) and plots, in the output folder.
+
+Latency is measured on the wall clock from when that datagram went on the wire, not from its
+timestamp: on a loaded machine the simulated interrogator falls behind its own clock (the
+simulator cannot keep up), and the trip clock would count that lag as the car's.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -167,6 +172,7 @@ def run_demo(
     log_file = (out / "edge.log").open("w")
     rt = Runtime(cfg, log=JsonLog(log_file))
     acked: dict[str, float] = {}
+    sent_at: dict[int, float] = {}  # datagram sequence -> wall time it went out
     rec = Recording()
     report: dict[str, PlayReport] = {}
     failure: list[BaseException] = []
@@ -193,6 +199,7 @@ def run_demo(
                     stop=player_stop,
                     truth_out=out / "truth.json",
                     samples_per_datagram=1000,
+                    on_datagram=sent_at.__setitem__,
                 )
             except BaseException as exc:  # reported after the run
                 failure.append(exc)
@@ -202,7 +209,6 @@ def run_demo(
 
         th = threading.Thread(target=player, name="railfbg-demo-player", daemon=True)
         th.start()
-        t_start = time.time()
         state = {"next": 0.0}
 
         def on_block(block: FeatureBlock, found: list[Detection]) -> None:
@@ -212,10 +218,12 @@ def run_demo(
                 return
             state["next"] = now + 0.5
             eng = rt.engine.counters() if rt.engine else None
-            x = block.t0_ns / 1e9 - t_start
+            # Where the stream is: its own samples (the block's end), not a wall clock that
+            # also counts the simulator's start-up; the trip ends at its length.
+            x = (block.first_sample + block.n) / rt.pipeline.fs
             n = sum(sum(s.events.values()) for s in rt.pipeline.stats.values())
             line = (
-                f"\r  t {x:5.1f} s  at {max(x, 0) * speed:7.1f} m  "
+                f"\r  t {x:5.1f} s  at {min(x * speed, length):7.1f} m  "
                 f"datagrams {eng.datagrams if eng else 0:7d}  gaps {eng.gaps if eng else 0:3d}  "
                 f"detections {n:2d}  acked {len(acked):2d}"
             )
@@ -237,7 +245,7 @@ def run_demo(
     play_report = report.get("play")
     truth: list[dict[str, Any]] = trip.truth(play_report.t0_ns if play_report else 0)["items"]
     rows = match(truth, outcomes(run.detections))
-    _print_table(rows, acked, say)
+    _print_table(rows, lambda d: _latency(d, acked, sent_at, play_report), say)
     eng = run.engine
     cpu = ((eng.get("cpu_acquire_ns") or 0) + (eng.get("cpu_dsp_ns") or 0)) / 1e9
     signal_s = play_report.samples / play_report.sample_rate_hz if play_report else 0.0
@@ -257,16 +265,27 @@ def run_demo(
     return 0 if found_all else 1
 
 
-def _print_table(rows: list[dict[str, Any]], acked: dict[str, float], say: Any) -> None:
+def _latency(d: Detection, acked: dict[str, float], sent_at: dict[int, float], play: Any) -> float:
+    """Seconds from the datagram that carried the impact going out to the first alert about it
+    (the early one when it was sent) acknowledged by the wayside; NaN when either is unknown."""
+    first = d.early or d.alert
+    if play is None or first.id not in acked:
+        return math.nan
+    sample = round((d.t_s * 1e9 - play.t0_ns) * play.sample_rate_hz / 1e9)
+    sent = sent_at.get(sample // play.samples_per_datagram)
+    return math.nan if sent is None else acked[first.id] - sent
+
+
+def _print_table(
+    rows: list[dict[str, Any]], latency: Callable[[Detection], float], say: Any
+) -> None:
     say(
         f"  {'item':15} {'rail':6} {'at (m)':>8} {'truth':6} {'detected':9} {'side':6} "
         f"{'error (m)':>9} {'latency (s)':>11}"
     )
     for r in rows:
         d: Detection | None = r["detection"]
-        # Latency to the first alert about it at the wayside: the early one when it was sent.
-        first = (d.early or d.alert) if d else None
-        lat = acked.get(first.id, math.nan) - d.t_s if d and first else math.nan
+        lat = latency(d) if d is not None else math.nan
         err = "" if math.isnan(r["error_m"]) else f"{r['error_m']:+.2f}"
         lat_s = "" if math.isnan(lat) else f"{lat:.3f}" + ("e" if d and d.early else " ")
         ok = r["truth"] == r["detected"]
@@ -276,8 +295,9 @@ def _print_table(rows: list[dict[str, Any]], acked: dict[str, float], say: Any) 
             f"{r['detected']:9} {r['side']:6} {err:>9} {lat_s:>11}  {mark}"
         )
     say(
-        "  latency: the wheel at the item to the first alert about it acknowledged by the "
-        "wayside; e = an early alert (20 ms after the impact; its conclusion followed)"
+        "  latency: the datagram carrying the impact sent to the first alert about it "
+        "acknowledged by the wayside; e = an early alert (20 ms after the impact; its "
+        "conclusion followed)"
     )
 
 

@@ -364,11 +364,15 @@ def play(
     workers: int | None = None,
     stop: threading.Event | None = None,
     progress: Callable[[PlayReport, float], None] | None = None,
+    on_datagram: Callable[[int, float], None] | None = None,
 ) -> PlayReport:
     """Play ``trip`` to ``to`` (``udp://host:port``); see the module docstring.
 
     ``fault_seed`` defaults to the trip's seed; ``workers`` (simulator processes) to 1 for a trip
-    of several sections, else 0; ``progress(report, fraction)`` is called about once a second.
+    of several sections, else 0; ``progress(report, fraction)`` is called about once a second;
+    ``on_datagram(sequence, wall_s)`` when a datagram first goes on the wire (``time.time()``;
+    not for a lost one): a receiver's latency can be measured from the datagram that carried a
+    sample, which on a loaded machine goes out later than its timestamp says.
     """
     trip.validate()
     model = model or InterrogatorModel(seed=trip.interrogator_seed)
@@ -414,7 +418,7 @@ def play(
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
         _run(
             trip, resampler, synth, layout, faults, sock, (host, port), sender, can_rate_hz,
-            report, block, max_pace, stop, progress,
+            report, block, max_pace, stop, progress, on_datagram,
         )  # fmt: skip
     finally:
         sock.close()
@@ -442,6 +446,7 @@ def _run(
     max_pace: bool,
     stop: threading.Event | None,
     progress: Callable[[PlayReport, float], None] | None,
+    on_datagram: Callable[[int, float], None] | None = None,
 ) -> None:
     fs = report.sample_rate_hz
     spd = report.samples_per_datagram
@@ -460,6 +465,8 @@ def _run(
         nonlocal max_sent
         for c in range(copies):
             sock.sendto(payload, addr)
+            if c == 0 and on_datagram is not None:
+                on_datagram(seq, time.time())
             report.sent += 1
             report.bytes_sent += len(payload)
             if c:
