@@ -8,7 +8,11 @@ Figures (one JSON line each, see tools/bench):
   time from the wheel reaching it (the interrogator's sample clock) to the collector's ack of
   the first alert about it arriving back at the edge (stored and acknowledged: the early alert
   when one was sent), p50 and p99, against the goal "the filters' delay + 50 ms" (the
-  decimator's and the db3 cascade's delays); and the same to the concluding (final) alert.
+  decimator's and the db3 cascade's delays); and the same to the concluding (final) alert. The
+  first is also given from the datagram that carried the impact going out (wall clock): the
+  trip clock counts the simulated interrogator's own lag on a loaded machine as the car's.
+- CPU: the car's, per axle box: the engine's threads and the pipeline thread (detectors, alerts
+  into the outbox), over the trip's signal time.
 - Replay: the same kind of trip written as a capture, replayed by ``railfbg replay`` at max pace
   (engine + both detectors): x real time (goal >= 20x), against the Python way of the same chain
   (read_capture, Converter, Decimator, WaveletCascade, Detector in a loop).
@@ -27,6 +31,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from benchrow import row
@@ -82,6 +87,7 @@ def live(
     )
     rt = Runtime(cfg, log=JsonLog(open(os.devnull, "w")))  # noqa: SIM115
     acked: dict[str, float] = {}
+    sent_at: dict[int, float] = {}
     rt.start()
     assert rt.engine is not None and rt.publisher is not None
     rt.publisher.on_ack = lambda ids: acked.update({i: time.time() for i in ids})
@@ -95,6 +101,7 @@ def live(
                 can=f"virtual:{channel}",
                 model=model,
                 samples_per_datagram=1000,
+                on_datagram=sent_at.__setitem__,
                 **faults,
             )
         finally:
@@ -111,15 +118,18 @@ def live(
     th.join(30)
     time.sleep(0.3)
     collector.close()
-    return rt, report, acked, out.get("report"), consumer_cpu
+    out["sent_at"] = sent_at
+    return rt, report, acked, out, consumer_cpu
 
 
 def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="bench-edge-"))
     trip = break_trip(LENGTH)
-    rt, report, acked, played, consumer_cpu = live(trip, work)
-    t0 = played.t0_ns / 1e9  # type: ignore[attr-defined]
-    lat, final_lat = [], []
+    rt, report, acked, out, consumer_cpu = live(trip, work)
+    played: Any = out["report"]
+    sent_at: dict[int, float] = out["sent_at"]  # type: ignore[assignment]
+    t0 = played.t0_ns / 1e9
+    lat, final_lat, lat_dgram = [], [], []
     found = early_sent = 0
     dets = report.detections  # type: ignore[attr-defined]
     for it in trip.items:
@@ -137,6 +147,10 @@ def main() -> None:
         early_sent += any(d.alert.stage == "early" for d in near)
         if firsts:
             lat.append(min(firsts) - t_meet)
+            seq = round(it.position / trip.speed * played.sample_rate_hz)
+            sent = sent_at.get(seq // played.samples_per_datagram)
+            if sent is not None:
+                lat_dgram.append(min(firsts) - sent)
         if standing[0].alert.id in acked:
             final_lat.append(acked[standing[0].alert.id] - t_meet)
     fc = rt.pipeline.detector.features
@@ -151,6 +165,10 @@ def main() -> None:
         for q in (50, 99):
             row(f"edge: break -> first alert stored+acked at wayside, p{q}",
                 float(np.percentile(lat, q)) * 1e3, "ms", goal=goal, larger=False)  # fmt: skip
+    if lat_dgram:
+        for q in (50, 99):
+            row(f"edge: impact's datagram sent -> first alert acked at wayside, p{q}",
+                float(np.percentile(lat_dgram, q)) * 1e3, "ms", goal=goal, larger=False)  # fmt: skip
     if final_lat:
         row("edge: break -> concluding alert stored+acked, p99",
             float(np.percentile(final_lat, 99)) * 1e3, "ms")  # fmt: skip
@@ -159,7 +177,7 @@ def main() -> None:
         goal="0", larger=False)  # fmt: skip
     eng = report.engine  # type: ignore[attr-defined]
     cpu = ((eng["cpu_acquire_ns"] or 0) + (eng["cpu_dsp_ns"] or 0)) / 1e9
-    dur = played.samples / played.sample_rate_hz  # type: ignore[attr-defined]
+    dur = played.samples / played.sample_rate_hz
     row("edge: engine CPU during the live trip", 100.0 * cpu / dur, "% of a core", goal="<= 25",
         larger=False)  # fmt: skip
     boxes = len(rt.pipeline.columns)
@@ -171,7 +189,8 @@ def main() -> None:
     replay(work)
 
     # Faults: 1 % each of loss, reordering, duplication.
-    _, rep2, _, played2, _ = live(trip, work, loss=0.01, reorder=0.01, duplicate=0.01)
+    _, rep2, _, out2, _ = live(trip, work, loss=0.01, reorder=0.01, duplicate=0.01)
+    played2: Any = out2["report"]
     e2 = rep2.engine  # type: ignore[attr-defined]
     pr = played2
     counted = (
