@@ -4,8 +4,8 @@ server, and one root for every railfbg exception.
 
 The import graph is read with ``ast`` from python/railfbg, not by importing: module-level and
 function-level imports both count (a lazy import is still a dependency; it only moves the cost).
-``if TYPE_CHECKING:`` imports count too. Dynamic imports by name (cli.py's COMMAND_MODULES) are
-not seen; cli.py loads every ``commands`` module and none imports it back.
+``if TYPE_CHECKING:`` imports count too. Dynamic imports by name (cli.py's COMMANDS and EXTENSIONS)
+are not seen; cli.py loads the ``commands`` modules by name and none imports it back.
 """
 
 from __future__ import annotations

@@ -21,14 +21,9 @@ from alerts_helpers.harness import Proc, endpoint, free_port, session, start_col
 from railfbg.alerts import Alert, AlertStore
 from railfbg.dashboard.server import is_loopback, parse_http_address
 
-# The real CLI frame with only the parts these tests need (see alerts_helpers.harness).
-RAILFBG = [
-    sys.executable,
-    "-c",
-    "import sys, railfbg.cli as c; "
-    "c.COMMAND_MODULES = ('railfbg.alerts.commands', 'railfbg.dashboard.commands'); "
-    "sys.exit(c.main())",
-]
+# The real CLI frame (it imports only the module of the command run; for collect, also the
+# dashboard's, which adds --http).
+RAILFBG = [sys.executable, "-m", "railfbg.cli"]
 
 
 def served_url(proc: Proc) -> str:
@@ -111,7 +106,7 @@ def test_dashboard_command_errors(tmp_path: Path, argv: list[str], message: str)
     Path(f"{db}.auth").write_text("no-colon\n")
     args = [a.format(tmp=tmp_path, db=db) for a in argv]
     proc = Proc([*RAILFBG, "dashboard", "--http", "127.0.0.1:0", *args], "dashboard")
-    assert proc.wait(30) == 2
+    assert proc.wait(30) == 1
     assert any(message in line for line in proc.err), proc.tail()
 
 

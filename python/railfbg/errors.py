@@ -20,6 +20,7 @@ __all__ = [
     "EngineError",
     "FrameError",
     "RailfbgError",
+    "UsageError",
 ]
 
 
@@ -28,7 +29,15 @@ class RailfbgError(Exception):
 
 
 class CommandError(RailfbgError):
-    """A user-facing failure of a ``railfbg`` subcommand: printed as one line, exit status 2."""
+    """A user-facing failure of a ``railfbg`` subcommand: printed as one line, exit status 1."""
+
+    status = 1
+
+
+class UsageError(CommandError):
+    """A bad option value found after parsing: printed as one line, exit status 2."""
+
+    status = 2
 
 
 class FrameError(RailfbgError, ValueError):

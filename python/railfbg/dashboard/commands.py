@@ -104,7 +104,7 @@ def server_from_args(args: argparse.Namespace, db_path: str, site_radius_m: floa
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add ``dashboard`` to the ``railfbg`` parser, and ``--http`` to ``collect`` if it is there."""
+    """Add ``dashboard`` to the ``railfbg`` parser."""
     p = sub.add_parser(
         "dashboard",
         help="wayside: web page and JSON API over a collector's alert store",
@@ -119,8 +119,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     add_http_args(p, default="127.0.0.1:8080")
     p.set_defaults(handler=cmd_dashboard)
 
-    # `railfbg collect --http`: the collector serves the dashboard too. Added from here because
-    # the dependency runs dashboard -> alerts, never back (alerts is on the car).
+
+def extend(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """``railfbg collect --http``: the collector serves the dashboard too. Added from here (see
+    railfbg.cli's EXTENSIONS) because the dependency runs dashboard -> alerts, never back:
+    alerts runs on the car."""
     collect = sub.choices.get("collect")
     if collect is not None:
         add_http_args(collect, default=None)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +31,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     h.add_argument("--tables", type=Path, default=Path("out/tables"), help="table cache dir")
     h.add_argument("--snr", type=str, default="100,30,10,6,3", help="white-noise SNRs")
     h.add_argument("--hidden", type=int, default=300, help="Gaussian units (default 300)")
+    h.add_argument("--members", type=int, default=5, help="networks per committee (default 5)")
+    h.add_argument("--p-nearest", type=int, default=20, help="width rule (default 20)")
     h.add_argument("--seed", type=int, default=0)
     h.add_argument("-j", "--workers", type=int, default=None, help="processes (default: cores)")
     h.set_defaults(handler=_evaluate_heldout)
@@ -71,7 +74,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     t.add_argument(
         "--k", type=float, default=None, help="multiple of sigma (default sqrt(2 ln fs))"
     )
-    t.add_argument("--edges", type=str, default=None, help="band edges in m/s, e.g. 0,10,20,30,150")
+    t.add_argument(
+        "--edges-mps", type=str, default=None, help="band edges in m/s, e.g. 0,10,20,30,150"
+    )
+    t.add_argument("--edges", dest="edges_mps", help=argparse.SUPPRESS)
     t.set_defaults(handler=_calibrate)
 
     tr = sub.add_parser(
@@ -90,6 +96,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     tr.add_argument("--thresholds", type=Path, default=None, help="bands JSON (paper features)")
     tr.add_argument("--hidden", type=int, default=100, help="Gaussian units (default 100)")
+    tr.add_argument("--members", type=int, default=1, help="bagged networks that vote (default 1)")
+    tr.add_argument(
+        "--p-nearest", type=int, default=2, help="centres in each width's rms (default 2)"
+    )
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument(
         "--calibration-share",
@@ -132,12 +142,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _floats(text: str, what: str) -> list[float]:
-    from railfbg.errors import CommandError
+    from railfbg.errors import UsageError
 
     try:
         return [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
-        raise CommandError(f"{what}: not a comma-separated list of numbers: {text!r}") from None
+        raise UsageError(f"{what}: not a comma-separated list of numbers: {text!r}") from None
 
 
 def _passes(dirs: list[Path]) -> list[Any]:
@@ -157,11 +167,11 @@ def _passes(dirs: list[Path]) -> list[Any]:
 
 def _corpus(args: argparse.Namespace) -> int:
     from railfbg.detect.corpus import passes
-    from railfbg.errors import CommandError
+    from railfbg.errors import UsageError
     from railfbg.sim.sweep import Sweep, run_sweep, summary
 
     if args.passes < 1 or (args.workers is not None and args.workers < 1):
-        raise CommandError("--passes and --workers must be >= 1")
+        raise UsageError("--passes and --workers must be >= 1")
     sweep = Sweep(
         passes(args.passes, args.seed, split=args.split, physics=args.physics),
         passes_per_shard=20,
@@ -180,11 +190,20 @@ def _calibrate(args: argparse.Namespace) -> int:
     from railfbg.detect.thresholds import DEFAULT_EDGES, calibrate
     from railfbg.detect.training import default_features
     from railfbg.errors import CommandError
+    from railfbg.progress import bar
 
-    edges = _floats(args.edges, "--edges") if args.edges else list(DEFAULT_EDGES)
+    edges = _floats(args.edges_mps, "--edges-mps") if args.edges_mps else list(DEFAULT_EDGES)
+    passes = _passes(args.corpus)
+    show = bar(len(passes))
+
+    def counted() -> Iterator[Any]:
+        for i, p in enumerate(passes, 1):
+            yield p
+            show(i)
+
     try:
         bands, report = calibrate(
-            _passes(args.corpus), default_features(), edges=edges, k=args.k, snr=args.snr
+            counted(), default_features(), edges=edges, k=args.k, snr=args.snr
         )
     except ValueError as exc:
         raise CommandError(str(exc)) from None
@@ -202,7 +221,7 @@ def _train(args: argparse.Namespace) -> int:
 
     from railfbg.detect.config import ThresholdBands
     from railfbg.detect.training import TrainConfig, default_features, train
-    from railfbg.errors import CommandError
+    from railfbg.errors import CommandError, UsageError
     from railfbg.progress import bar
 
     fc = replace(default_features(), kind=args.features)
@@ -213,11 +232,13 @@ def _train(args: argparse.Namespace) -> int:
             raise CommandError(f"{args.thresholds}: not a thresholds file ({exc})") from None
         fc = replace(fc, bands=bands)
     if not 0.0 <= args.calibration_share < 1.0:
-        raise CommandError(f"--calibration-share must be in [0, 1), not {args.calibration_share}")
+        raise UsageError(f"--calibration-share must be in [0, 1), not {args.calibration_share}")
     try:
         cfg = TrainConfig(
             features=fc,
             n_hidden=args.hidden,
+            members=args.members,
+            p_nearest=args.p_nearest,
             seed=args.seed,
             calibration_share=args.calibration_share,
         )
@@ -323,12 +344,17 @@ def _evaluate_heldout(args: argparse.Namespace) -> int:
             model = Detector.load(args.model)
         except (FileNotFoundError, ModelFileError) as exc:
             raise CommandError(str(exc)) from None
-    cfg = TrainConfig(n_hidden=args.hidden, seed=args.seed)
-    if model is not None:
+    cfg = TrainConfig(
+        n_hidden=args.hidden, members=args.members, p_nearest=args.p_nearest, seed=args.seed
+    )
+    if model is not None:  # the folds are trained as the model was
+        c = model.meta.get("config", {})
         cfg = TrainConfig(
             features=model.features,
-            n_hidden=int(model.meta.get("config", {}).get("n_hidden", args.hidden)),
-            seed=int(model.meta.get("config", {}).get("seed", args.seed)),
+            n_hidden=int(c.get("n_hidden", args.hidden)),
+            members=int(c.get("members", args.members)),
+            p_nearest=int(c.get("p_nearest", args.p_nearest)),
+            seed=int(c.get("seed", args.seed)),
         )
     snrs = _floats(args.snr, "--snr")
     rng = np.random.default_rng([cfg.seed, 5])
@@ -375,7 +401,17 @@ def _evaluate_heldout(args: argparse.Namespace) -> int:
         "defect; breaks count from 10 mm (the goals'), cracks and squats of every size.",
     ]
     fold_notes = {f.name: f.what for f in heldout.FOLDS if f.name in folds}
-    md = heldout_report.write(inside, folds, model.meta, args.output, notes, fold_notes)
+    md = heldout_report.write(
+        inside,
+        folds,
+        model.meta,
+        args.output,
+        notes,
+        fold_notes,
+        train=train,
+        model=model,
+        test=test,
+    )
     pooled = [o for outs, _, _ in folds.values() for o in outs]
     for goal, reached, met in heldout_report.goal_rows(pooled):
         print(f"  {goal}: {reached} ({'met' if met else 'NOT met'})")

@@ -1,4 +1,5 @@
-"""``railfbg`` subcommands of the ingest part: capture-info, calibrate."""
+"""``railfbg`` subcommands of the ingest part: capture-info, calibrate (ingest-demo is the
+bench's, in railfbg.testbed.commands)."""
 
 from __future__ import annotations
 
@@ -38,14 +39,18 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     g.add_argument("--grating", required=True, help="grating name, e.g. s0-z")
     g.add_argument("--sweep", type=Path, required=True)
     g.add_argument("--degree", type=int, default=3)
-    g.add_argument("--out", type=Path, required=True)
+    g.add_argument("-o", "--output", type=Path, help="calibration to write (required)")
+    g.set_defaults(required_output=True)
+    g.add_argument("--out", type=Path, dest="output", help=argparse.SUPPRESS)
     g.set_defaults(handler=_calibrate_grating)
     s = csub.add_parser("sensitivity", help="fit one set's 3x3 sensitivity matrix")
     s.add_argument("--calibration", type=Path, required=True)
     s.add_argument("--set", type=int, required=True, dest="set_id")
     s.add_argument("--capture", type=Path, required=True)
     s.add_argument("--reference", type=Path, required=True)
-    s.add_argument("--out", type=Path, required=True)
+    s.add_argument("-o", "--output", type=Path, help="calibration to write (required)")
+    s.set_defaults(required_output=True)
+    s.add_argument("--out", type=Path, dest="output", help=argparse.SUPPRESS)
     s.set_defaults(handler=_calibrate_sensitivity)
 
 
@@ -133,12 +138,12 @@ def _calibrate_grating(args: argparse.Namespace) -> int:
         raise CommandError(f"{args.sweep}: {exc}") from None
     g.poly_nm = [float(c) for c in coef]
     g.ratio_range = (float(r_min), float(r_max))
-    cal.save(args.out)
+    cal.save(args.output)
     print(
         f"{g.name}: {len(r)} points, rms residual {rms * 1e3:.4f} pm, "
         f"r in [{r_min:.3f}, {r_max:.3f}], coefficients {np.array2string(coef, precision=6)}"
     )
-    print(f"wrote {args.out}")
+    print(f"wrote {args.output}")
     return 0
 
 
@@ -169,11 +174,11 @@ def _calibrate_sensitivity(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CommandError(f"{args.capture}: {exc}") from None
     cal.sets[idx[0]].sensitivity = s.tolist()
-    cal.save(args.out)
+    cal.save(args.output)
     print(
         f"set {args.set_id}: {int(ok.sum())} samples, rms residual "
         f"{np.array2string(rms, precision=4)} microstrain"
     )
     print(np.array2string(s, precision=5))
-    print(f"wrote {args.out}")
+    print(f"wrote {args.output}")
     return 0

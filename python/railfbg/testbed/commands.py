@@ -28,13 +28,15 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("trip", type=Path, nargs="?", help="trip file (.toml or .json)")
     p.add_argument("--to", default="udp://127.0.0.1:5600", help="destination udp://host:port")
     p.add_argument("--can", default=None, help="CAN bus interface:channel, e.g. virtual:vcan0")
-    p.add_argument("--can-rate", type=float, default=20.0, help="speed frames per second")
+    p.add_argument("--can-rate-hz", type=float, default=20.0, help="speed frames per second (Hz)")
+    p.add_argument("--can-rate", type=float, dest="can_rate_hz", help=argparse.SUPPRESS)
     p.add_argument("--loss", type=float, default=0.0, help="probability a datagram is lost")
     p.add_argument("--reorder", type=float, default=0.0, help="probability one is held back")
     p.add_argument("--duplicate", type=float, default=0.0, help="probability one is sent twice")
     p.add_argument("--fault-seed", type=int, default=None, help="default: the trip's seed")
     p.add_argument("--samples-per-datagram", type=int, default=250)
-    p.add_argument("--length", type=float, default=None, help="override the trip length (m)")
+    p.add_argument("--length-m", type=float, default=None, help="override the trip length (m)")
+    p.add_argument("--length", type=float, dest="length_m", help=argparse.SUPPRESS)
     p.add_argument("--calibration-out", type=Path, default=None, help="write calibration JSON")
     p.add_argument("--truth-out", type=Path, default=None, help="write the truth JSON")
     p.add_argument("--report-out", type=Path, default=None, help="write the play report JSON")
@@ -52,8 +54,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         ),
     )
     d.add_argument("-o", "--output", type=Path, default=Path("out/demo"), help="folder")
-    d.add_argument("--speed", type=float, default=25.0, help="train speed, m/s (default 25)")
-    d.add_argument("--length", type=float, default=2000.0, help="trip length, m (default 2000)")
+    d.add_argument("--speed-mps", type=float, default=25.0, help="train speed, m/s (default 25)")
+    d.add_argument("--speed", type=float, dest="speed_mps", help=argparse.SUPPRESS)
+    d.add_argument("--length-m", type=float, default=2000.0, help="trip length, m (default 2000)")
+    d.add_argument("--length", type=float, dest="length_m", help=argparse.SUPPRESS)
     d.add_argument("--loss", type=float, default=0.0, help="datagram loss probability")
     d.add_argument("--seed", type=int, default=7)
     d.set_defaults(handler=_demo)
@@ -67,8 +71,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
             "it back, convert counts to acceleration and compare with what was applied."
         ),
     )
-    p.add_argument("--out", type=Path, default=Path("out"), help="output folder (default: out)")
-    p.add_argument("--duration", type=float, default=0.5, help="seconds of signal (default 0.5)")
+    p.add_argument(
+        "-o", "--output", type=Path, default=Path("out"), help="output folder (default: out)"
+    )
+    p.add_argument("--out", type=Path, dest="output", help=argparse.SUPPRESS)
+    p.add_argument("--duration-s", type=float, default=0.5, help="seconds of signal (default 0.5)")
+    p.add_argument("--duration", type=float, dest="duration_s", help=argparse.SUPPRESS)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-plot", action="store_true", help="skip the PNG")
     p.set_defaults(handler=_ingest_demo)
@@ -81,8 +89,8 @@ def _run(args: argparse.Namespace) -> int:
 
     try:
         trip = Trip.load(args.trip) if args.trip else Trip()
-        if args.length is not None:
-            trip = trip.with_(length=args.length)
+        if args.length_m is not None:
+            trip = trip.with_(length=args.length_m)
             trip.validate()
     except ValueError as exc:
         raise CommandError(str(exc)) from exc
@@ -104,7 +112,7 @@ def _run(args: argparse.Namespace) -> int:
             trip,
             args.to,
             can=args.can,
-            can_rate_hz=args.can_rate,
+            can_rate_hz=args.can_rate_hz,
             loss=args.loss,
             reorder=args.reorder,
             duplicate=args.duplicate,
@@ -152,19 +160,19 @@ def _demo(args: argparse.Namespace) -> int:
 
     try:
         return run_demo(
-            args.output, speed=args.speed, length=args.length, loss=args.loss, seed=args.seed
+            args.output, speed=args.speed_mps, length=args.length_m, loss=args.loss, seed=args.seed
         )
     except DemoError as exc:
         raise CommandError(str(exc)) from None
 
 
 def _ingest_demo(args: argparse.Namespace) -> int:
-    from railfbg.errors import CommandError
+    from railfbg.errors import UsageError
     from railfbg.testbed import ingest_demo as demo
 
-    if not 0.01 <= args.duration <= 60:
-        raise CommandError(f"--duration must be between 0.01 and 60 s, not {args.duration}")
-    r = demo.run(args.out, duration_s=args.duration, seed=args.seed, plot=not args.no_plot)
+    if not 0.01 <= args.duration_s <= 60:
+        raise UsageError(f"--duration-s must be between 0.01 and 60 s, not {args.duration_s}")
+    r = demo.run(args.output, duration_s=args.duration_s, seed=args.seed, plot=not args.no_plot)
     st = r.stats
     rate = r.samples / r.seconds / 1e6 if r.seconds > 0 else float("nan")
     print(f"capture      {r.capture} ({r.capture.stat().st_size / 1e6:.1f} MB)")
