@@ -37,9 +37,9 @@ fn temp(name: &str) -> PathBuf {
     std::env::temp_dir().join(format!("railfbg-engine-{}-{name}", std::process::id()))
 }
 
-/// Converter -> Decimator -> Cascade over everything at once: (acceleration [m x 6], details
-/// per column [levels x m]).
-fn by_hand(c: &[u16]) -> (Vec<f64>, Vec<Vec<f64>>) {
+/// Converter -> Decimator -> `x * scale` -> Cascade over everything at once: (acceleration
+/// [m x 6], details per column [levels x m]).
+fn by_hand(c: &[u16], scale: f64) -> (Vec<f64>, Vec<Vec<f64>>) {
     let cal = cal();
     let mut conv = Converter::new(&cal).unwrap();
     let n = c.len() / 16;
@@ -55,7 +55,8 @@ fn by_hand(c: &[u16]) -> (Vec<f64>, Vec<Vec<f64>>) {
         y.truncate(m);
         let mut casc = Cascade::new("db3", 4, None).unwrap();
         let (mut det, mut thr, mut rep) = (vec![0.0; 4 * m], vec![0.0; 4 * m], vec![false; m]);
-        casc.process(&y, &mut det, &mut thr, &mut rep).unwrap();
+        let scaled: Vec<f64> = y.iter().map(|v| v * scale).collect();
+        casc.process(&scaled, &mut det, &mut thr, &mut rep).unwrap();
         dec_cols.push(y);
         details.push(det);
     }
@@ -146,7 +147,7 @@ fn capture_replay_matches_the_stages_run_by_hand() {
     let blocks = drain(&mut e);
     assert!(!e.running());
     let (acc, det) = joined(&blocks);
-    let (ref_acc, ref_det) = by_hand(&c);
+    let (ref_acc, ref_det) = by_hand(&c, 1.0);
     assert_eq!(acc, ref_acc);
     assert_eq!(det, ref_det);
     assert_eq!(
@@ -161,6 +162,17 @@ fn capture_replay_matches_the_stages_run_by_hand() {
     }
     let k = e.counters();
     assert_eq!((k.samples, k.blocks, k.malformed_total()), (230_000, 4, 0));
+    // With an input scale, the acceleration stays m/s^2 and the details are of the scaled
+    // acceleration, bit for bit.
+    let mut cfg = EngineConfig::new(Source::Capture(path.clone()), cal());
+    cfg.chain.input_scale = 0.25;
+    let mut e = Engine::start(cfg).unwrap();
+    assert_eq!(e.info().input_scale, 0.25);
+    let (acc, det) = joined(&drain(&mut e));
+    let (_, scaled_det) = by_hand(&c, 0.25);
+    assert_eq!(acc, ref_acc);
+    assert_eq!(det, scaled_det);
+    assert_ne!(det, ref_det);
     std::fs::remove_file(path).unwrap();
 }
 
