@@ -42,6 +42,7 @@ DETECT_OFFLINE = {
 
 CAR_ENTRY_POINTS = (
     "railfbg.edge.runtime",
+    "railfbg.edge.check",
     "railfbg.edge.commands",
     "railfbg.edge.recording",
     "railfbg.alerts.publisher",
