@@ -21,14 +21,9 @@ from alerts_helpers.harness import Proc, endpoint, free_port, session, start_col
 from railfbg.alerts import Alert, AlertStore
 from railfbg.dashboard.server import is_loopback, parse_http_address
 
-# The real CLI frame with only the parts these tests need (see alerts_helpers.harness).
-RAILFBG = [
-    sys.executable,
-    "-c",
-    "import sys, railfbg.cli as c; "
-    "c.COMMAND_MODULES = ('railfbg.alerts.commands', 'railfbg.dashboard.commands'); "
-    "sys.exit(c.main())",
-]
+# The real CLI frame (it imports only the module of the command run; for collect, also the
+# dashboard's, which adds --http).
+RAILFBG = [sys.executable, "-m", "railfbg.cli"]
 
 
 def served_url(proc: Proc) -> str:

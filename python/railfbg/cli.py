@@ -22,7 +22,7 @@ from collections.abc import Sequence
 #: command -> (module that registers it, one-line help), in --help order.
 COMMANDS: dict[str, tuple[str, str]] = {
     "ingest-demo": (
-        "railfbg.ingest.commands",
+        "railfbg.testbed.commands",
         "synthesise a short interrogator capture, ingest it, print and plot the result",
     ),
     "capture-info": ("railfbg.ingest.commands", "summarise a capture file: layout, frames, damage"),
@@ -76,7 +76,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "run the whole chain on a capture and report what it detected where",
     ),
     "demo": (
-        "railfbg.edge.commands",
+        "railfbg.testbed.commands",
         "a simulated 2 km trip end to end: interrogator -> UDP -> engine -> zenoh",
     ),
     "record": (
@@ -84,10 +84,15 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "write a capture file from the live interrogator stream (UDP)",
     ),
     "interrogator-sim": (
-        "railfbg.edge.sim_commands",
+        "railfbg.testbed.commands",
         "play a simulated trip as 1 MS/s interrogator UDP datagrams, with CAN speed frames",
     ),
 }
+
+#: Modules that add options to a command another module registers, with ``extend(subparsers)``:
+#: the dashboard adds ``--http`` to ``collect`` (the dependency runs dashboard -> alerts, so the
+#: alerts package, which runs on the car, does not import the web server).
+EXTENSIONS: dict[str, tuple[str, ...]] = {"collect": ("railfbg.dashboard.commands",)}
 
 #: Modules that add subcommands, in --help order (each once).
 COMMAND_MODULES: tuple[str, ...] = tuple(dict.fromkeys(m for m, _ in COMMANDS.values()))
@@ -110,18 +115,6 @@ NEEDS: dict[str, tuple[str, ...]] = {
 }
 
 log = logging.getLogger("railfbg")
-
-
-class CommandError(Exception):
-    """A user-facing failure: printed as one line, exit status 1."""
-
-    status = 1
-
-
-class UsageError(CommandError):
-    """A bad option value found after parsing: printed as one line, exit status 2."""
-
-    status = 2
 
 
 class _Formatter(argparse.HelpFormatter):
@@ -174,6 +167,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     if command in COMMANDS:
         importlib.import_module(COMMANDS[command][0]).register(sub)
+        for module in EXTENSIONS.get(command, ()):
+            importlib.import_module(module).extend(sub)
     # Sub-parsers are listed in the order they are added: re-add the stubs in table order.
     real = dict(sub.choices)
     helps = {a.dest: a for a in sub._choices_actions}
@@ -227,6 +222,8 @@ def _missing(exc: ImportError) -> str | None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from railfbg.errors import CommandError  # here: --help imports no railfbg module at all
+
     args_in = list(sys.argv[1:] if argv is None else argv)
     command = _command_of(args_in)
     try:
@@ -272,8 +269,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    # Run through the package's own module object so that CommandError is the class the command
-    # modules raise (``python -m`` would otherwise load this file twice, as two modules).
-    from railfbg.cli import main as _main
-
-    sys.exit(_main())
+    sys.exit(main())

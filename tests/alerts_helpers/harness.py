@@ -20,16 +20,9 @@ import zenoh
 
 HERE = Path(__file__).resolve().parent
 EDGE = HERE / "edge.py"
-# The real ``railfbg`` CLI frame (railfbg.cli.main) with only the alerts subcommands registered,
-# so these tests do not depend on the import state of other parts being worked on in the same
-# tree. Not ``python -m railfbg.cli``: that runs cli.py as __main__, whose CommandError is then a
-# different class from the one the command modules raise.
-RAILFBG = [
-    sys.executable,
-    "-c",
-    "import sys, railfbg.cli as c; c.COMMAND_MODULES = ('railfbg.alerts.commands',); "
-    "sys.exit(c.main())",
-]
+# The real ``railfbg`` CLI frame (railfbg.cli.main), which imports only the module of the
+# command run (for ``collect``, also the dashboard's, which adds ``--http``).
+RAILFBG = [sys.executable, "-m", "railfbg.cli"]
 
 
 def free_port() -> int:

@@ -90,9 +90,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--stats-interval", type=float, default=0.0, help="print counters every S seconds"
     )
     add_link_args(p)
-    from railfbg.dashboard.commands import add_http_args
-
-    add_http_args(p, default=None)  # --http HOST:PORT also serves the dashboard (docs/dashboard.md)
+    # --http HOST:PORT (the dashboard in this process, docs/dashboard.md) is added to this parser
+    # by railfbg.dashboard.commands.extend (railfbg.cli's EXTENSIONS): alerts runs on the car
+    # and does not import the wayside's web server.
     p.set_defaults(handler=cmd_collect)
 
     p = sub.add_parser(
@@ -127,7 +127,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
     """Run the collector until interrupted."""
     from railfbg.alerts.collector import Collector, CollectorConfig
     from railfbg.alerts.signing import load_keys
-    from railfbg.cli import CommandError
+    from railfbg.errors import CommandError
 
     try:
         keys = load_keys(args.keys) if args.keys else None
@@ -148,11 +148,10 @@ def cmd_collect(args: argparse.Namespace) -> int:
     except Exception as exc:  # zenoh.ZError: endpoint in use, router unreachable
         raise CommandError(f"zenoh: {exc}") from None
     web = None
-    if args.http is not None:
-        from railfbg.dashboard.commands import server_from_args
-
+    make_web = getattr(args, "web_server", None)  # set with --http by railfbg.dashboard.commands
+    if make_web is not None and getattr(args, "http", None) is not None:
         try:
-            web = server_from_args(args, args.db, args.site_radius_m).start()
+            web = make_web(args, args.db, args.site_radius_m).start()
         except CommandError:
             collector.close()
             raise
@@ -195,7 +194,7 @@ def _table(rows: list[list[str]], header: list[str]) -> None:
 def _remote(args: argparse.Namespace, prefix: str) -> list[dict[str, Any]]:
     import zenoh
 
-    from railfbg.cli import CommandError, UsageError
+    from railfbg.errors import CommandError, UsageError
 
     if not (args.connect or args.zenoh_config):
         raise UsageError("give --db FILE, --connect ENDPOINT or --zenoh-config FILE")
@@ -238,7 +237,7 @@ def cmd_alerts(args: argparse.Namespace) -> int:
     from railfbg.alerts.schema import alert_from_dict
     from railfbg.alerts.sites import group_sites
     from railfbg.alerts.store import AlertStore, HistoryFilter
-    from railfbg.cli import CommandError, UsageError
+    from railfbg.errors import CommandError, UsageError
 
     flt = HistoryFilter(
         fleet=args.fleet,

@@ -43,7 +43,7 @@ def add_http_args(p: argparse.ArgumentParser, default: str | None) -> None:
 
 
 def _first_line(path: str, what: str) -> str:
-    from railfbg.cli import CommandError
+    from railfbg.errors import CommandError
 
     try:
         with open(path, encoding="utf-8") as f:
@@ -57,8 +57,8 @@ def _first_line(path: str, what: str) -> str:
 
 def server_from_args(args: argparse.Namespace, db_path: str, site_radius_m: float) -> Any:
     """Build (not start) the :class:`DashboardServer` the options describe; CommandError if bad."""
-    from railfbg.cli import CommandError
     from railfbg.dashboard.server import DashboardConfig, DashboardServer, parse_http_address
+    from railfbg.errors import CommandError
 
     try:
         host, port = parse_http_address(args.http)
@@ -118,6 +118,16 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--site-radius-m", type=float, default=5.0, help="site grouping distance (m)")
     add_http_args(p, default="127.0.0.1:8080")
     p.set_defaults(handler=cmd_dashboard)
+
+
+def extend(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """``railfbg collect --http``: the collector serves the dashboard too. Added from here (see
+    railfbg.cli's EXTENSIONS) because the dependency runs dashboard -> alerts, never back:
+    alerts runs on the car."""
+    collect = sub.choices.get("collect")
+    if collect is not None:
+        add_http_args(collect, default=None)
+        collect.set_defaults(web_server=server_from_args)
 
 
 def cmd_dashboard(args: argparse.Namespace) -> int:

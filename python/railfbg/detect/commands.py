@@ -142,7 +142,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _floats(text: str, what: str) -> list[float]:
-    from railfbg.cli import UsageError
+    from railfbg.errors import UsageError
 
     try:
         return [float(v) for v in text.split(",") if v.strip()]
@@ -151,8 +151,8 @@ def _floats(text: str, what: str) -> list[float]:
 
 
 def _passes(dirs: list[Path]) -> list[Any]:
-    from railfbg.cli import CommandError
     from railfbg.detect.corpus import read_passes
+    from railfbg.errors import CommandError
 
     out = []
     for d in dirs:
@@ -166,8 +166,8 @@ def _passes(dirs: list[Path]) -> list[Any]:
 
 
 def _corpus(args: argparse.Namespace) -> int:
-    from railfbg.cli import UsageError
     from railfbg.detect.corpus import passes
+    from railfbg.errors import UsageError
     from railfbg.sim.sweep import Sweep, run_sweep, summary
 
     if args.passes < 1 or (args.workers is not None and args.workers < 1):
@@ -187,9 +187,9 @@ def _corpus(args: argparse.Namespace) -> int:
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
     from railfbg.detect.thresholds import DEFAULT_EDGES, calibrate
     from railfbg.detect.training import default_features
+    from railfbg.errors import CommandError
     from railfbg.progress import bar
 
     edges = _floats(args.edges_mps, "--edges-mps") if args.edges_mps else list(DEFAULT_EDGES)
@@ -219,9 +219,9 @@ def _calibrate(args: argparse.Namespace) -> int:
 def _train(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from railfbg.cli import CommandError, UsageError
     from railfbg.detect.config import ThresholdBands
     from railfbg.detect.training import TrainConfig, default_features, train
+    from railfbg.errors import CommandError, UsageError
     from railfbg.progress import bar
 
     fc = replace(default_features(), kind=args.features)
@@ -260,9 +260,9 @@ def _train(args: argparse.Namespace) -> int:
 
 def _train_cached(args: argparse.Namespace, cfg: Any) -> Any:
     """Event training through one corpus's candidate table (cached with --table)."""
-    from railfbg.cli import CommandError
     from railfbg.detect import table
     from railfbg.detect.training import train_table
+    from railfbg.errors import CommandError
     from railfbg.progress import bar
 
     if len(args.corpus) != 1:
@@ -289,12 +289,12 @@ def _train_cached(args: argparse.Namespace, cfg: Any) -> Any:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
     from railfbg.detect import baselines, evaluate, report
     from railfbg.detect.detector import Detector
     from railfbg.detect.rbf import ModelFileError
     from railfbg.detect.thresholds import calibrate
     from railfbg.detect.training import default_features
+    from railfbg.errors import CommandError
     from railfbg.progress import bar
 
     snrs = _floats(args.snr, "--snr")
@@ -330,12 +330,12 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _evaluate_heldout(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
     from railfbg.detect import heldout, heldout_report, table
     from railfbg.detect.dataset import SensorNoise
     from railfbg.detect.detector import Detector
     from railfbg.detect.rbf import ModelFileError
     from railfbg.detect.training import TrainConfig, train_table
+    from railfbg.errors import CommandError
     from railfbg.progress import bar
 
     model = None
@@ -420,9 +420,9 @@ def _evaluate_heldout(args: argparse.Namespace) -> int:
 
 
 def _model_info(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
     from railfbg.detect.detector import DEFAULT_MODEL, FORMAT, VERSION
     from railfbg.detect.rbf import ModelFileError, load_npz
+    from railfbg.errors import CommandError
 
     path = args.model or DEFAULT_MODEL
     try:

@@ -1,5 +1,5 @@
 """``railfbg run`` (the edge daemon), ``railfbg replay`` (a capture through the whole chain) and
-``railfbg demo`` (a simulated trip end to end)."""
+``railfbg demo`` lives with the bench, in railfbg.testbed.commands."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from railfbg.vehicle.options import add_vehicle_args, vehicle_config
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add ``run``, ``replay`` and ``demo`` to the ``railfbg`` parser."""
+    """Add ``run`` and ``replay`` to the ``railfbg`` parser."""
     r = sub.add_parser(
         "run",
         help="the edge daemon: interrogator -> detector -> alerts (one TOML config)",
@@ -62,29 +62,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     rp.add_argument("--json", action="store_true", help="one JSON document instead of a table")
     rp.set_defaults(handler=_replay)
 
-    d = sub.add_parser(
-        "demo",
-        help="a simulated 2 km trip end to end: interrogator -> UDP -> engine -> zenoh",
-        description=(
-            "Simulate a 2 km trip (a crack, a break, joints, a frog and a switch), play it as "
-            "a 1 MS/s interrogator over UDP on loopback with CAN speed on a virtual bus, run "
-            "the edge chain on it and publish to a wayside collector over zenoh, all in this "
-            "command; then print truth against detections and write plots."
-        ),
-    )
-    d.add_argument("-o", "--output", type=Path, default=Path("out/demo"), help="folder")
-    d.add_argument("--speed-mps", type=float, default=25.0, help="train speed, m/s (default 25)")
-    d.add_argument("--speed", type=float, dest="speed_mps", help=argparse.SUPPRESS)
-    d.add_argument("--length-m", type=float, default=2000.0, help="trip length, m (default 2000)")
-    d.add_argument("--length", type=float, dest="length_m", help=argparse.SUPPRESS)
-    d.add_argument("--loss", type=float, default=0.0, help="datagram loss probability")
-    d.add_argument("--seed", type=int, default=7)
-    d.set_defaults(handler=_demo)
-
 
 def _run(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
     from railfbg.edge.config import ConfigError, EdgeConfig
+    from railfbg.errors import CommandError
 
     try:
         cfg = EdgeConfig.load(args.config)
@@ -93,7 +74,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.dbc is not None:
         from dataclasses import replace
 
-        from railfbg.cli import UsageError
+        from railfbg.errors import UsageError
 
         if cfg.vehicle_bus is None:
             raise UsageError(f"--dbc: {args.config} has no [vehicle_can] table")
@@ -123,10 +104,10 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _replay(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError, UsageError
     from railfbg.edge.config import DetectorSection, EdgeConfig, InterrogatorSection
     from railfbg.edge.pipeline import TrackOdometry, outcomes
     from railfbg.edge.runtime import JsonLog, Runtime
+    from railfbg.errors import CommandError, UsageError
 
     if args.speed_mps is not None and not (
         math.isfinite(args.speed_mps) and 0 <= args.speed_mps <= 150
@@ -243,18 +224,6 @@ def _replay(args: argparse.Namespace) -> int:
     if f.get("last_error"):
         print(f"  last error: {f['last_error']}")
     return 0
-
-
-def _demo(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
-    from railfbg.edge.demo import DemoError, run_demo
-
-    try:
-        return run_demo(
-            args.output, speed=args.speed_mps, length=args.length_m, loss=args.loss, seed=args.seed
-        )
-    except DemoError as exc:
-        raise CommandError(str(exc)) from None
 
 
 def _capture_seconds(path: Path) -> float:

@@ -42,7 +42,7 @@ def record(
 ) -> RecordResult:
     """Record ``source`` (``udp://host:port``) into ``path`` for ``seconds`` (None: until
     KeyboardInterrupt). ``on_start``, if given, is called with the bound ``host:port``."""
-    rec = _core.Recorder(source, str(path), jitter_depth=jitter_datagrams)
+    rec = _core.Recorder(source, str(path), jitter_datagrams=jitter_datagrams)
     if on_start is not None:
         on_start(rec.local_addr)
     t0 = time.monotonic()
@@ -82,7 +82,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _record(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError, UsageError
+    from railfbg.errors import CommandError, UsageError
 
     if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
         raise UsageError(f"--duration-s must be a positive number, not {args.duration_s}")

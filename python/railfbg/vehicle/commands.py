@@ -32,7 +32,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def _info(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from railfbg.cli import CommandError
+    from railfbg.errors import CommandError
     from railfbg.progress import bar
     from railfbg.vehicle import VehicleCodec, VehicleError, read_log
     from railfbg.vehicle.bus import time_range

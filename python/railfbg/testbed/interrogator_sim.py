@@ -1,7 +1,7 @@
 """The simulated interrogator: a simulated trip played as UDP datagrams at 1 MS/s, in real time.
 
 ``play(trip, to="udp://127.0.0.1:5600") -> PlayReport`` simulates both wheels of a
-:class:`~railfbg.edge.trip.Trip` section by section (in a worker process when the trip has more
+:class:`~railfbg.testbed.trip.Trip` section by section (in a worker process when the trip has more
 than one section, so the simulator never holds up the pacing), interpolates the simulator's
 output linearly to the interrogator rate block by block, turns it into photodiode counts with the
 Rust forward model (``InterrogatorModel.synthesizer``) and sends one frame per datagram
@@ -44,15 +44,15 @@ from urllib.parse import urlparse
 import numpy as np
 import numpy.typing as npt
 
-from railfbg.edge.trip import (
+from railfbg.ingest.capture import encode_frame
+from railfbg.sim.interrogator import InterrogatorModel
+from railfbg.testbed.trip import (
     SectionPlan,
     Trip,
     section_plans,
     simulate_section,
     stitch,
 )
-from railfbg.ingest.capture import encode_frame
-from railfbg.sim.interrogator import InterrogatorModel
 
 #: Largest UDP payload (IPv4).
 MAX_DATAGRAM = 65_507
@@ -364,11 +364,15 @@ def play(
     workers: int | None = None,
     stop: threading.Event | None = None,
     progress: Callable[[PlayReport, float], None] | None = None,
+    on_datagram: Callable[[int, float], None] | None = None,
 ) -> PlayReport:
     """Play ``trip`` to ``to`` (``udp://host:port``); see the module docstring.
 
     ``fault_seed`` defaults to the trip's seed; ``workers`` (simulator processes) to 1 for a trip
-    of several sections, else 0; ``progress(report, fraction)`` is called about once a second.
+    of several sections, else 0; ``progress(report, fraction)`` is called about once a second;
+    ``on_datagram(sequence, wall_s)`` when a datagram first goes on the wire (``time.time()``;
+    not for a lost one): a receiver's latency can be measured from the datagram that carried a
+    sample, which on a loaded machine goes out later than its timestamp says.
     """
     trip.validate()
     model = model or InterrogatorModel(seed=trip.interrogator_seed)
@@ -414,7 +418,7 @@ def play(
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
         _run(
             trip, resampler, synth, layout, faults, sock, (host, port), sender, can_rate_hz,
-            report, block, max_pace, stop, progress,
+            report, block, max_pace, stop, progress, on_datagram,
         )  # fmt: skip
     finally:
         sock.close()
@@ -442,6 +446,7 @@ def _run(
     max_pace: bool,
     stop: threading.Event | None,
     progress: Callable[[PlayReport, float], None] | None,
+    on_datagram: Callable[[int, float], None] | None = None,
 ) -> None:
     fs = report.sample_rate_hz
     spd = report.samples_per_datagram
@@ -460,6 +465,8 @@ def _run(
         nonlocal max_sent
         for c in range(copies):
             sock.sendto(payload, addr)
+            if c == 0 and on_datagram is not None:
+                on_datagram(seq, time.time())
             report.sent += 1
             report.bytes_sent += len(payload)
             if c:
