@@ -18,6 +18,7 @@ import pytest
 from railfbg.alerts.collector import Collector, CollectorConfig
 from railfbg.alerts.link import LinkConfig
 from railfbg.alerts.store import HistoryFilter
+from railfbg.detect import heldout_report
 from railfbg.detect.config import FeatureConfig
 from railfbg.detect.detector import Detector
 from railfbg.dsp import WaveletCascade
@@ -174,14 +175,17 @@ def test_an_event_on_both_rails_at_once_is_a_feature_and_one_rail_is_reported() 
     assert n >= 5
 
 
+PEAK_G_D1 = heldout_report.feature_names(4, 4).index("peak g d1")
+
+
 class _BySize:
-    """Final classes by the finest scale's peak (feature 4, log10 model units): > 1.5 a break,
-    > 0.4 a crack, else none."""
+    """Final classes by the finest scale's peak (feature set 4's input 0, log10 model units):
+    > 1.5 a break, > 0.4 a crack, else none."""
 
     n_inputs = FeatureConfig(kind="event").n_features
 
     def predict(self, x: np.ndarray) -> np.ndarray:
-        peak = 10.0 ** np.asarray(x)[:, 4]
+        peak = 10.0 ** np.asarray(x)[:, PEAK_G_D1]
         k = np.where(peak > 1.5, 2, np.where(peak > 0.4, 1, 0))
         return np.eye(3)[k]
 

@@ -172,7 +172,7 @@ def write(
             "## Real sensors (held out, pooled): gain +-20 %, coloured noise, spikes",
             "",
             HEAD.format(what="SNR", extra=""),
-            "| --- |" * 7,
+            "|" + " --- |" * 7,
         ]
         for snr, outs in by_snr(sensor).items():
             lines.append(_row(_snr(snr), outs))
@@ -255,16 +255,19 @@ def write(
 
 
 def feature_names(levels: int, features: int) -> list[str]:
-    """Names of feature set 2/3's inputs (railfbg.detect.candidates._features_v2)."""
-    from railfbg.detect.candidates import ENERGY_WINDOWS
+    """Names of feature set 2, 3 or 4's inputs (railfbg.detect.candidates._features_v2)."""
+    from railfbg.detect.candidates import ENERGY_WINDOWS, relative_inputs
 
     names = []
     for what in ("peak/level", "peak g", "energy share", "ring-down", "lag"):
         names += [f"{what} d{j}" for j in range(1, levels + 1)]
     names += ["length", "impacts", "coarse symmetry", "impact interval", "coarse before"]
-    if features == 3:
+    if features >= 3:
         for lo, hi in ENERGY_WINDOWS:
             names += [f"map {lo}..{hi} d{j}" for j in range(1, levels + 1)]
+    if features == 4:
+        drop = set(relative_inputs(levels))
+        names = [n for i, n in enumerate(names) if i not in drop]
     return names
 
 
@@ -315,8 +318,7 @@ def feature_section(table: Table, out: Path, top: int = 8) -> list[str]:
         "",
         "Fisher ratio (squared difference of the two groups' means over the mean of their "
         "variances) of each input on the training table's candidates; the strongest three per "
-        "pair. Peak/level is in units of the scale's running level, peak g absolute, the shares "
-        "and the map free of the gain.",
+        "pair. Peak g is absolute (model units); the shares and the map are free of the gain.",
         "",
         "| pair | strongest inputs (Fisher ratio) |",
         "| --- | --- |",
