@@ -25,6 +25,7 @@ from railfbg.dsp import WaveletCascade
 from railfbg.edge.config import (
     AlertsSection,
     ConfigError,
+    DetectorSection,
     EdgeConfig,
     InterrogatorSection,
 )
@@ -263,7 +264,24 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def test_capture_to_wayside_collector(break_capture: tuple[Path, Path], tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def eager_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The shipped networks with the early look deciding by raw argmax: the early-alert
+    lifecycle through the whole chain is under test here, not the shipped operating point
+    (which calls only about half the breaks early: docs/detection/report.md)."""
+    import dataclasses
+
+    from railfbg.detect.classes import Decision
+
+    det = Detector.load()
+    path = tmp_path_factory.mktemp("model") / "eager.npz"
+    dataclasses.replace(det, early_decision=Decision()).save(path)
+    return path
+
+
+def test_capture_to_wayside_collector(
+    break_capture: tuple[Path, Path], eager_model: Path, tmp_path: Path
+) -> None:
     cap, cal = break_capture
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     collector = Collector(
@@ -277,6 +295,7 @@ def test_capture_to_wayside_collector(break_capture: tuple[Path, Path], tmp_path
             alerts=AlertsSection(
                 outbox=tmp_path / "outbox.sqlite", link=LinkConfig(connect=[endpoint])
             ),
+            detector=DetectorSection(model=str(eager_model)),
             fixed_speed_mps=10.0,
         )
         lines: list[str] = []
