@@ -283,3 +283,27 @@ def test_a_committee_round_trips_and_votes(tmp_path: Path) -> None:
     np.savez(tmp_path / "bad.npz", **z)
     with pytest.raises(ModelFileError, match="member 2"):
         Detector.load(tmp_path / "bad.npz")
+
+
+def test_a_cached_table_is_reused_only_for_its_own_corpus(corpus: Path, tmp_path: Path) -> None:
+    import shutil
+
+    from railfbg.detect import table
+    from railfbg.detect.training import TrainConfig
+
+    fc = TrainConfig().features
+    variants = [table.Variant(30.0)]
+    cache = tmp_path / "t.npz"
+    first = table.from_corpus(corpus, fc, variants, cache=cache, seed=1, workers=1)
+    t = table.Table.load(cache)
+    t.meta["marker"] = "cached"
+    t.save(cache)
+    assert table.from_corpus(corpus, fc, variants, cache=cache, seed=1).meta.get("marker")
+    # Another corpus (here: the same shards, fewer passes) rebuilds it.
+    other = tmp_path / "other"
+    shutil.copytree(corpus, other)
+    m = json.loads((other / "manifest.json").read_text())
+    m["n_passes"] = 6
+    (other / "manifest.json").write_text(json.dumps(m))
+    again = table.from_corpus(other, fc, variants, cache=cache, seed=1, workers=1)
+    assert "marker" not in again.meta and len(again.runs) == 6 < len(first.runs)

@@ -138,9 +138,13 @@ def draw_physics(rng: np.random.Generator) -> dict[str, Any]:
     return {"preset": "freight_loaded", "payload": 0.0, "overrides": overrides, "tags": tags}
 
 
-def _profile_for(speed: float, rng: np.random.Generator) -> dict[str, Any]:
-    """A random vertical profile; four times in five an FRA class that allows ``speed``."""
-    if rng.random() < 0.2:
+def _profile_for(speed: float, rng: np.random.Generator) -> dict[str, Any] | None:
+    """A random vertical profile: one pass in ten a smooth (newly ground) rail with none, else
+    three times in four an FRA class that allows ``speed`` and otherwise any of PROFILES."""
+    u = rng.random()
+    if u < 0.1:
+        return None
+    if u < 0.1 + 0.9 * 0.2:
         return dict(PROFILES[int(rng.integers(len(PROFILES)))])
     lowest = next((c for c, lim in enumerate(FRA_FREIGHT_LIMITS, 1) if speed <= lim), 6)
     return {"psd": "fra", "track_class": int(rng.integers(lowest, 7))}
@@ -242,9 +246,11 @@ def _randomised(
             "output_rate": output_rate,
             "seed": int(rng.integers(2**31)) + i,
             "items": items,
-            "irregularity": _profile_for(speed, rng),
         }
-        out.append({"scenario": scen, "tags": phys["tags"]})
+        profile = _profile_for(speed, rng)
+        if profile is not None:
+            scen["irregularity"] = profile
+        out.append({"scenario": scen, "tags": {**phys["tags"], "smooth": profile is None}})
     return [_tagged(d["scenario"], d["tags"]) for d in out]
 
 

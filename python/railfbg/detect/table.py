@@ -15,8 +15,10 @@ would give on the same noisy signal, without running the signal again: a test ch
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import zipfile
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -260,6 +262,22 @@ def white(snrs: Sequence[float | None]) -> list[Variant]:
     return [Variant(s) for s in snrs]
 
 
+def corpus_digest(directory: str | Path) -> str:
+    """SHA-256 of a corpus's pass descriptions (every finished shard's scenarios and items, in
+    order): what a cached table was built from."""
+    d = Path(directory)
+    try:
+        manifest = json.loads((d / "manifest.json").read_text())
+        names = sorted(n for n, e in manifest["shards"].items() if e.get("done"))
+        h = hashlib.sha256(str(manifest.get("n_passes")).encode())
+        for name in names:
+            with np.load(d / name, allow_pickle=False) as z:
+                h.update(str(z["passes_json"]).encode())
+    except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"{d}: not a readable corpus ({exc})") from None
+    return h.hexdigest()
+
+
 def from_corpus(
     directory: str | Path,
     fc: FeatureConfig,
@@ -268,11 +286,12 @@ def from_corpus(
     **kwargs: Any,
 ) -> Table:
     """:func:`build` over a corpus directory, cached in ``cache`` (.npz) when given: a cache of
-    other features, variants or seed is rebuilt."""
+    another corpus (its digest), features, variants or seed is rebuilt."""
     want = {
         "features": fc.to_dict(),
         "variants": [v.to_dict() for v in variants],
         "seed": kwargs.get("seed", 0),
+        "corpus_sha256": corpus_digest(directory),
     }
     if cache is not None and Path(cache).exists():
         try:
@@ -283,6 +302,7 @@ def from_corpus(
             pass
     t = build(read_passes(directory), fc, variants, **kwargs)
     t.meta["corpus"] = str(directory)
+    t.meta["corpus_sha256"] = want["corpus_sha256"]
     if cache is not None:
         Path(cache).parent.mkdir(parents=True, exist_ok=True)
         t.save(cache)
