@@ -307,3 +307,40 @@ def test_a_cached_table_is_reused_only_for_its_own_corpus(corpus: Path, tmp_path
     (other / "manifest.json").write_text(json.dumps(m))
     again = table.from_corpus(other, fc, variants, cache=cache, seed=1, workers=1)
     assert "marker" not in again.meta and len(again.runs) == 6 < len(first.runs)
+
+
+def test_evaluate_heldout_writes_the_report_on_held_out_physics(tmp_path: Path) -> None:
+    """A tiny randomised corpus through railfbg evaluate-heldout: every fold trains without its
+    region and is judged inside it; the report has the goals, the folds and the plots."""
+    from railfbg.detect import heldout, table
+
+    def corpus(n: int, seed: int, split: str) -> Path:
+        scen = [{**p, "duration": 0.8} for p in passes(n, seed, split=split)]
+        for p in scen:  # every item inside the shorter pass
+            p["items"] = [it for it in p["items"] if it["kind"] != "wheel_flat"]
+            for it in p["items"]:
+                it["position"] = 2.0 + 0.4 * p["speed"]
+        d = tmp_path / split
+        run_sweep(Sweep(scen, 8), d, workers=1)
+        return d
+
+    train, test = corpus(40, 21, "train"), corpus(16, 22, "test")
+    out = tmp_path / "report"
+    r = _cli(
+        "evaluate-heldout", "--train", train, "--test", test, "-o", out, "--tables",
+        tmp_path / "tables", "--hidden", "6", "--members", "2", "--p-nearest", "2",
+        "--snr", "30", "-j", "1",
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    md = (out / "report.md").read_text()
+    assert "## Goals, on physics held out from training" in md and "## Held-out folds" in md
+    assert (out / "recall_snr.png").stat().st_size > 1000
+    assert (out / "reliability.png").stat().st_size > 1000
+    # A fold's training table holds none of its region, its test table nothing else.
+    tr = table.Table.load(tmp_path / "tables" / "train.npz")
+    te = table.Table.load(tmp_path / "tables" / "test.npz")
+    for fold in heldout.FOLDS:
+        a, b = heldout.fold_tables(tr, te, fold)
+        assert not any(fold.holds(run["tags"]) for run in a.runs)
+        assert all(fold.holds(run["tags"]) for run in b.runs)
+        assert len(a.runs) + sum(fold.holds(run["tags"]) for run in tr.runs) == len(tr.runs)

@@ -166,10 +166,10 @@ def passes(
         raise ValueError(f"split must be 'train' or 'test', not {split!r}")
     if physics not in PHYSICS:
         raise ValueError(f"physics must be one of {PHYSICS}, not {physics!r}")
-    if physics == "randomised":
-        return _randomised(n, seed, split, duration, mix, output_rate)
     if n < 0 or not duration > 0:
         raise ValueError("n must be >= 0 and duration > 0")
+    if physics == "randomised":
+        return _randomised(n, seed, split, duration, mix, output_rate)
     rng = np.random.default_rng([seed, 0 if split == "train" else 1])
     kinds = list(mix)
     p = np.array([mix[k] for k in kinds], dtype=np.float64)

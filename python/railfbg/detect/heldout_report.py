@@ -91,6 +91,11 @@ def goal_rows(outs: Sequence[Outcome]) -> list[tuple[str, str, bool]]:
     ]
 
 
+def _goal_table(title: str, outs: Sequence[Outcome]) -> list[str]:
+    rows = [f"| {g} | {r} | {'yes' if m else '**no**'} |" for g, r, m in goal_rows(outs)]
+    return [f"## {title}", "", "| goal | reached | met |", "| --- | --- | --- |", *rows, ""]
+
+
 def _row(name: str, outs: Sequence[Outcome], extra: str = "") -> str:
     s: Summary = summarise(outs)
     return (
@@ -124,21 +129,12 @@ def write(
     out.mkdir(parents=True, exist_ok=True)
     pooled = [o for outs, _, _ in folds.values() for o in outs]
     lines = ["# Detector evaluation", "", *notes, ""]
-    lines += [
-        "## Goals, on physics held out from training (all folds pooled, white noise)",
-        "",
-        "| goal | reached | met |",
-        "| --- | --- | --- |",
-    ]
-    lines += [f"| {g} | {r} | {'yes' if m else '**no**'} |" for g, r, m in goal_rows(pooled)]
-    lines += [
-        "",
-        "## The same goals in distribution (the shipped model, every test pass)",
-        "",
-        "| goal | reached | met |",
-        "| --- | --- | --- |",
-    ]
-    lines += [f"| {g} | {r} | {'yes' if m else '**no**'} |" for g, r, m in goal_rows(inside)]
+    lines += _goal_table(
+        "Goals, on physics held out from training (all folds pooled, white noise)", pooled
+    )
+    lines += _goal_table(
+        "The same goals in distribution (the shipped model, every test pass)", inside
+    )
     lines += [
         "",
         "## Held-out folds",
