@@ -9,7 +9,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from railfbg.alerts import Alert, AlertError, Excerpt, parse_alert
-from railfbg.alerts.schema import MAX_EXCERPT, MAX_PAYLOAD_BYTES, parse_alert_key
+from railfbg.alerts.schema import (
+    MAX_DETECTED_NS,
+    MAX_EXCERPT,
+    MAX_PAYLOAD_BYTES,
+    MIN_DETECTED_NS,
+    parse_alert_key,
+)
 
 
 def sample(**kw: object) -> Alert:
@@ -45,7 +51,7 @@ def test_round_trip_keeps_every_field() -> None:
     score=st.floats(0, 1),
     odo=st.floats(-1e7, 1e7),
     speed=st.floats(0, 120),
-    ns=st.integers(1, 2**63 - 1),
+    ns=st.integers(MIN_DETECTED_NS, MAX_DETECTED_NS),
     samples=st.lists(st.floats(-1e6, 1e6), max_size=64),
     kind=st.sampled_from(["crack", "break"]),
     side=st.sampled_from(["left", "right"]),
@@ -153,7 +159,7 @@ def test_alert_keys() -> None:
 def test_round_trip_of_each_stage(stage: str, revises: str | None) -> None:
     a = sample(stage=stage, revises=revises)
     d = json.loads(a.to_json())
-    assert d["version"] == 2
+    assert d["version"] == 3
     assert d["stage"] == stage
     assert ("revises" in d) == (revises is not None)
     b = parse_alert(a.to_json())

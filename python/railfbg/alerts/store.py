@@ -1,4 +1,8 @@
-"""The wayside's alert store: SQLite on disk, one row per alert id, plus the rejections.
+"""The wayside's alert store: SQLite on disk, one row per (fleet, vehicle, id), plus rejections.
+
+An alert's identity is (fleet, vehicle, id): ids are unique per car only, so one car reusing
+another's id (by bug or on purpose) stores its own row and is acked for its own alert; it can
+never make the wayside acknowledge, or hide, another car's alert.
 
 The collector acknowledges an alert only after the transaction holding it has committed with
 ``synchronous=FULL`` (WAL), so an acked alert survives the server's power cut too.
@@ -8,7 +12,8 @@ own. Which alert concludes which (``revised_by``) is not stored but found when r
 ``revises`` index: so it is the same whichever of an early alert and its conclusion arrived
 first, and nothing has to be updated when the second one does. A file made before version 2 is
 migrated in place when opened for writing (its rows are final alerts); read-only, it is read
-as it is.
+as it is. A file whose key is the id alone (before store version 3, ``PRAGMA user_version``) is
+rebuilt with the (fleet, vehicle, id) key when opened for writing.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ from railfbg.alerts.schema import KINDS, STAGES, Alert, alert_from_dict
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS alerts (
-    id TEXT PRIMARY KEY,
+    id TEXT NOT NULL,
     fleet TEXT NOT NULL,
     vehicle TEXT NOT NULL,
     side TEXT NOT NULL,
@@ -42,7 +47,8 @@ CREATE TABLE IF NOT EXISTS alerts (
     received_ns INTEGER NOT NULL,
     payload TEXT NOT NULL,
     stage TEXT NOT NULL DEFAULT 'final',
-    revises TEXT
+    revises TEXT,
+    PRIMARY KEY (fleet, vehicle, id)
 );
 CREATE INDEX IF NOT EXISTS alerts_vehicle_time ON alerts (vehicle, detected_ns);
 CREATE INDEX IF NOT EXISTS alerts_time ON alerts (detected_ns);
@@ -56,6 +62,8 @@ CREATE TABLE IF NOT EXISTS rejected (
     size INTEGER NOT NULL
 );
 """
+# PRAGMA user_version of a file with the (fleet, vehicle, id) key; older files have 0.
+STORE_VERSION = 3
 # Added by schema version 2; a file made before it gets them by ALTER TABLE (see _migrate).
 _LIFECYCLE_COLUMNS = {"stage": "TEXT NOT NULL DEFAULT 'final'", "revises": "TEXT"}
 _LIFECYCLE_INDEX = "CREATE INDEX IF NOT EXISTS alerts_revises ON alerts (revises)"
@@ -198,12 +206,38 @@ class StoredAlert:
 
 
 def _migrate(db: sqlite3.Connection) -> None:
-    """Add the version-2 columns to a table made before them (rows keep stage 'final')."""
-    have = {str(r[1]) for r in db.execute("PRAGMA table_info(alerts)")}
-    for name, decl in _LIFECYCLE_COLUMNS.items():
-        if name not in have:
-            db.execute(f"ALTER TABLE alerts ADD COLUMN {name} {decl}")
-    db.execute(_LIFECYCLE_INDEX)
+    """Bring an older file up to date: the version-2 columns (rows keep stage 'final'), then
+    the (fleet, vehicle, id) key, in one transaction."""
+    if int(db.execute("PRAGMA user_version").fetchone()[0]) >= STORE_VERSION:
+        return
+    db.execute("BEGIN IMMEDIATE")
+    try:
+        info = list(db.execute("PRAGMA table_info(alerts)"))
+        have = {str(r[1]) for r in info}
+        for name, decl in _LIFECYCLE_COLUMNS.items():
+            if name not in have:
+                db.execute(f"ALTER TABLE alerts ADD COLUMN {name} {decl}")
+        key = [str(r[1]) for r in sorted(info, key=lambda r: int(r[5])) if int(r[5]) > 0]
+        if key != ["fleet", "vehicle", "id"]:
+            # SQLite cannot change a primary key in place: copy into a table made by the
+            # current schema, in the old insertion order (the dashboard follows rowid).
+            db.execute("ALTER TABLE alerts RENAME TO alerts_before_v3")
+            for idx in ("alerts_vehicle_time", "alerts_time", "alerts_odometer", "alerts_revises"):
+                db.execute(f"DROP INDEX IF EXISTS {idx}")
+            for stmt in _SCHEMA.split(";"):
+                if "alerts (" in stmt or "ON alerts" in stmt:
+                    db.execute(stmt)
+            db.execute(
+                f"INSERT INTO alerts ({_COLUMNS}) SELECT {_COLUMNS} FROM alerts_before_v3 "
+                "ORDER BY rowid"
+            )
+            db.execute("DROP TABLE alerts_before_v3")
+        db.execute(_LIFECYCLE_INDEX)
+        db.execute(f"PRAGMA user_version = {STORE_VERSION}")
+        db.execute("COMMIT")
+    except BaseException:
+        db.execute("ROLLBACK")
+        raise
 
 
 class AlertStore:
