@@ -34,7 +34,7 @@ def test_oldest_first_ack_removes_and_reopen_keeps(tmp_path: Path) -> None:
     batch = alerts("cbcbc")
     assert ob.add(batch) == batch
     assert ob.add(batch[:2]) == []  # an id is held once
-    assert [p.id for p in ob.due(sent_before_ns=1, limit=10)] == [a.id for a in batch]
+    assert [p.id for p in ob.due(now_ns=1, limit=10)] == [a.id for a in batch]
     assert ob.ack([batch[1].id, "never-sent"]) == 1
     ob.close()
     ob = Outbox(path)

@@ -74,7 +74,7 @@ def test_bad_payloads_and_keys_are_rejected_and_counted(tmp_path: Path) -> None:
         ("bad_field", key, variant(kind="dent")),
         ("bad_field", key, variant(detected_ns=1.5)),
         ("bad_field", key, variant(position={"odometer_m": "12"})),
-        ("bad_field", key, json.dumps({**base, "score": float("nan")}).encode()),
+        ("bad_json", key, json.dumps({**base, "score": float("nan")}).encode()),  # NaN: not JSON
         ("oversized", key, variant(padding="x" * (MAX_PAYLOAD_BYTES + 1))),
         ("key_mismatch", "railfbg/alert/f1/v2/right", variant()),
         ("key_mismatch", "railfbg/alert/f1/v1/left", variant()),

@@ -6,6 +6,8 @@ fills it; the server runs in this process on port 0 and is spoken to with ``http
 
 from __future__ import annotations
 
+import dataclasses
+
 import base64
 import csv
 import http.client
@@ -125,6 +127,8 @@ def serve(db: Path) -> Iterator[Any]:
     servers: list[DashboardServer] = []
 
     def start(**kw: Any) -> tuple[DashboardServer, Client]:
+        # Marking without credentials needs insecure=True; the tests of credentials give them.
+        kw.setdefault("insecure", "token" not in kw and "basic" not in kw)
         srv = DashboardServer(DashboardConfig(db, port=0, poll_s=0.05, **kw)).start()
         servers.append(srv)
         return srv, Client(srv)
@@ -241,8 +245,10 @@ def test_unknown_ids_and_paths_are_404_and_wrong_methods_405(db: Path, serve: An
 
 
 def test_alert_detail_has_metadata_and_the_four_aligned_scales(db: Path, serve: Any) -> None:
+    # An id no version-3 sender may use, as a store from an older collector can hold: the
+    # dashboard still quotes and shows it.
     odd = "a/b c?d#e%<b>"
-    a = make_alert(3, kind="break", samples=True, alert_id=odd)
+    a = dataclasses.replace(make_alert(3, kind="break", samples=True), id=odd)
     insert(db, [a, make_alert(4, vehicle="car-0002")])
     _, c = serve()
     doc = c.get("/api/alerts/" + quote(odd, safe=""))

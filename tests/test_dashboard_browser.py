@@ -292,6 +292,7 @@ def serve(store_path: Path) -> Iterator[Any]:
     servers: list[DashboardServer] = []
 
     def start(**kw: Any) -> DashboardServer:
+        kw.setdefault("insecure", "token" not in kw and "basic" not in kw)
         srv = DashboardServer(DashboardConfig(store_path, port=0, poll_s=0.1, **kw)).start()
         servers.append(srv)
         return srv

@@ -38,7 +38,7 @@ OTHER = alert("o1", 60.0, vehicle="car-2", odo=1001.0)
 class Server:
     def __init__(self, db: Path) -> None:
         self.db = db
-        self.srv = DashboardServer(DashboardConfig(db, port=0, poll_s=0.05)).start()
+        self.srv = DashboardServer(DashboardConfig(db, port=0, poll_s=0.05, insecure=True)).start()
 
     def get(self, path: str, status: int = 200) -> Any:
         try:

@@ -129,6 +129,8 @@ def start_collector(db: Path, port: int, *extra: str, scheme: str = "tcp") -> Pr
     """``railfbg collect`` listening on 127.0.0.1:port; returns once it says it is ready."""
     argv = [*RAILFBG, "collect", "--db", str(db)]
     argv += ["--listen", f"{scheme}/127.0.0.1:{port}", *extra]
+    if "--keys" not in extra:
+        argv.append("--insecure")  # these tests are about delivery, not authentication
     proc = Proc(argv, "collector")
     proc.wait_line("railfbg collect:", 20, stream="err")
     return proc

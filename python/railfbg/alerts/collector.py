@@ -9,8 +9,15 @@ What is rejected and why (the reason tags, counted in :class:`CollectorStats` an
 ``bad_key`` (not ``railfbg/alert/<fleet>/<vehicle>/<left|right>``), ``oversized``, ``bad_json``,
 ``bad_type``, ``bad_schema``, ``missing_field``, ``bad_field``, ``key_mismatch`` (payload's
 fleet/vehicle/side differ from its key), ``unknown_vehicle`` / ``bad_signature`` (when a key file
-is configured), ``not_put`` (a delete on an alert key), ``overload`` (queue full; not acked, so
-the edge sends it again).
+is configured), ``not_put`` (a delete on an alert key), ``overload`` (queue full, by count or by
+bytes; not acked, so the edge sends it again), ``invalid`` (anything else a payload made the
+validation or the store raise: the guard, so that no message can stop the worker).
+
+Every message is handled on its own: whatever one payload raises is caught around that payload,
+counted by reason and kept in the ``rejected`` table, and the next is stored. Rejections an edge
+cannot fix by sending again (:data:`~railfbg.alerts.schema.PERMANENT_REASONS`) are told to it in
+the ack message (``rejected``: id and reason) so it moves them to its dead letters instead of
+resending them forever; that part is signed like the acks when the vehicle's key is known.
 
 Early alerts and their conclusions (schema version 2) are stored like any other alert, each id
 once; the history queryable replies each alert with ``revised_by`` (the id of the alert that
@@ -20,11 +27,14 @@ concludes it, or null), and sites are built from the alerts that stand
 
 from __future__ import annotations
 
+import contextlib
 import json
 import queue
 import sqlite3
 import sys
 import threading
+import time
+import collections
 from collections import Counter
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field, replace
@@ -35,7 +45,9 @@ import zenoh
 
 from railfbg.alerts.link import LinkConfig
 from railfbg.alerts.schema import (
+    _ID,
     MAX_PAYLOAD_BYTES,
+    PERMANENT_REASONS,
     Alert,
     AlertError,
     ack_key,
@@ -56,7 +68,9 @@ STATS_PREFIX = "railfbg/stats/collector"
 class CollectorConfig:
     """Wayside settings. ``keys`` maps "<fleet>/<vehicle>" to its HMAC secret; None: unsigned.
 
-    ``site_radius_m`` is the grouping distance of the fleet view (metres).
+    ``site_radius_m`` is the grouping distance of the fleet view (metres). The intake queue
+    holds at most ``queue_max`` samples and ``queue_max_bytes`` of payload (32 MiB): beyond
+    either a sample is dropped and counted (``overload``), so a flood cannot grow the memory.
     """
 
     db_path: str | Path
@@ -65,6 +79,7 @@ class CollectorConfig:
     keys: dict[str, bytes] | None = None
     batch_max: int = 2000
     queue_max: int = 200_000
+    queue_max_bytes: int = 32 << 20
     site_radius_m: float = 5.0
 
 
@@ -81,6 +96,8 @@ class CollectorStats:
     queries: int = 0
     query_errors: int = 0
     store_errors: int = 0
+    worker_errors: int = 0
+    nacked: int = 0
     rejected: dict[str, int] = field(default_factory=dict)
 
     @property
@@ -90,6 +107,16 @@ class CollectorStats:
 
 
 _Item = tuple[str, bytes, bytes | None, bool]
+# (key, reason, detail, size) of a rejection, as the store keeps it.
+_Rejection = tuple[str, str, str, int]
+
+
+def _reason(exc: Exception) -> tuple[str, str]:
+    """Reason tag and a one-line detail (at most 300 characters) of a rejected payload."""
+    if isinstance(exc, AlertError):
+        return exc.reason, exc.detail[:300]
+    text = str(exc) if not isinstance(exc, RecursionError) else "nested too deeply"
+    return "invalid", f"{type(exc).__name__}: {text}"[:300]
 
 
 class Collector:
@@ -103,6 +130,11 @@ class Collector:
         self.last_error: str | None = None
         self.store = AlertStore(config.db_path)
         self._queue: queue.Queue[_Item] = queue.Queue(maxsize=config.queue_max)
+        self._queued_bytes = 0
+        # Rejections decided on zenoh's threads (oversized), for the worker to count and store;
+        # bounded, so a flood of them is counted by the deque's drops (see _take_early).
+        self._early: collections.deque[_Rejection] = collections.deque(maxlen=10_000)
+        self._early_seen = 0
         self._stop = threading.Event()
         self._session = zenoh.open(config.link.to_zenoh())
         self._ack_pubs: dict[str, zenoh.Publisher] = {}
@@ -118,17 +150,60 @@ class Collector:
     # -- intake --------------------------------------------------------------------------------
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        att = sample.attachment.to_bytes() if sample.attachment is not None else None
-        item = (
-            str(sample.key_expr),
-            sample.payload.to_bytes(),
-            att,
-            sample.kind == zenoh.SampleKind.PUT,
-        )
+        # On zenoh's thread: nothing here may raise, and nothing big may be kept.
+        try:
+            size = len(sample.payload)
+            if size > MAX_PAYLOAD_BYTES:
+                # Refused before it is copied out of zenoh's buffer; the worker records it.
+                self._early.append(
+                    (
+                        str(sample.key_expr)[:300],
+                        "oversized",
+                        f"{size} bytes > {MAX_PAYLOAD_BYTES}",
+                        size,
+                    )
+                )
+                self._wake_worker()
+                return
+            with self._stats_lock:
+                if self._queued_bytes + size > self.config.queue_max_bytes:
+                    self._rejected["overload"] += 1
+                    self.stats.rejected = dict(self._rejected)
+                    return
+                self._queued_bytes += size
+            att = sample.attachment.to_bytes() if sample.attachment is not None else None
+            item = (
+                str(sample.key_expr),
+                sample.payload.to_bytes(),
+                att[:256] if att is not None else None,  # a signature is 84 bytes
+                sample.kind == zenoh.SampleKind.PUT,
+            )
+        except Exception:
+            self._reject("invalid")
+            return
         try:
             self._queue.put_nowait(item)
         except queue.Full:
+            self._unqueued(size)
             self._reject("overload")
+
+    def _wake_worker(self) -> None:
+        # An empty marker item wakes the worker (which is waiting on the queue) to record the
+        # early rejections; a full queue is busy anyway.
+        with contextlib.suppress(queue.Full):
+            self._queue.put_nowait(("", b"", None, False))
+
+    def _take_early(self) -> list[_Rejection]:
+        out: list[_Rejection] = []
+        while True:
+            try:
+                out.append(self._early.popleft())
+            except IndexError:
+                return out
+
+    def _unqueued(self, size: int) -> None:
+        with self._stats_lock:
+            self._queued_bytes -= size
 
     def _reject(self, reason: str) -> None:
         # Called from zenoh's threads (overload) and the worker.
@@ -159,14 +234,22 @@ class Collector:
 
     def _process(self, items: list[_Item]) -> None:
         good: list[Alert] = []
-        rejections: list[tuple[str, str, str, int]] = []
+        rejections: list[_Rejection] = []
+        nacks: dict[tuple[str, str], list[dict[str, str]]] = {}
+        rejections.extend(self._take_early())
+        n_received = len(rejections)
         for key, payload, att, is_put in items:
+            if not key:
+                continue  # a wake-up marker
+            n_received += 1
             try:
                 good.append(self._validate(key, payload, att, is_put))
-            except AlertError as exc:
-                rejections.append((key, exc.reason, exc.detail[:300], len(payload)))
-        fresh = self.store.insert(good, rejections)
-        self.stats.received += len(items)
+            except Exception as exc:  # the guard: whatever one payload raises stays with it
+                reason, detail = _reason(exc)
+                rejections.append((key, reason, detail, len(payload)))
+                self._nack_for(key, payload, reason, nacks)
+        fresh = self._insert(good, rejections)
+        self.stats.received += n_received
         for _, reason, _, _ in rejections:
             self._reject(reason)
         n_new = sum(fresh)
@@ -174,12 +257,61 @@ class Collector:
         self.stats.duplicates += len(fresh) - n_new
         # Duplicates are acked again: their first ack may be what was lost.
         by_vehicle: dict[tuple[str, str], list[str]] = {}
-        for a in good:
-            by_vehicle.setdefault((a.fleet, a.vehicle), []).append(a.id)
-        for (fleet, vehicle), ids in by_vehicle.items():
-            self._ack(fleet, vehicle, ids)
+        for a, ok in zip(good, fresh, strict=True):
+            if ok is not None:
+                by_vehicle.setdefault((a.fleet, a.vehicle), []).append(a.id)
+        for fv in set(by_vehicle) | set(nacks):
+            self._ack(fv[0], fv[1], by_vehicle.get(fv, []), nacks.get(fv, []))
 
-    def _ack(self, fleet: str, vehicle: str, ids: list[str]) -> None:
+    def _insert(self, good: list[Alert], rejections: list[_Rejection]) -> list[bool | None]:
+        """Store a batch in one commit; if something in it makes the store raise other than
+        an I/O or lock error, store one by one and reject (``invalid``) what still raises.
+
+        Returns per alert True (new), False (stored already) or None (refused by the store).
+        """
+        try:
+            return list(self.store.insert(good, rejections))
+        except (sqlite3.OperationalError, OSError):
+            raise  # disk full, locked: nothing acked, the edges resend (see _run)
+        except Exception:
+            pass
+        out: list[bool | None] = []
+        for a in good:
+            try:
+                out.extend(self.store.insert([a]))
+            except (sqlite3.OperationalError, OSError):
+                raise
+            except Exception as exc:
+                reason, detail = _reason(exc)
+                rejections.append((a.key, "invalid", f"{a.id}: {detail}", 0))
+                out.append(None)
+        self.store.insert([], rejections)
+        return out
+
+    def _nack_for(
+        self,
+        key: str,
+        payload: bytes,
+        reason: str,
+        nacks: dict[tuple[str, str], list[dict[str, str]]],
+    ) -> None:
+        """Note a permanent rejection for the ack message, if it can be told to a vehicle."""
+        if reason not in PERMANENT_REASONS:
+            return
+        try:
+            fleet, vehicle, _ = parse_alert_key(key)
+            # The id, if the payload is JSON enough to say one (it was refused: parse again,
+            # bounded by the size check, guarded like the first time).
+            d = json.loads(payload) if len(payload) <= MAX_PAYLOAD_BYTES else None
+            alert_id = d.get("id") if isinstance(d, dict) else None
+        except Exception:
+            return
+        if isinstance(alert_id, str) and _ID.match(alert_id):
+            nacks.setdefault((fleet, vehicle), []).append({"id": alert_id, "reason": reason})
+
+    def _ack(
+        self, fleet: str, vehicle: str, ids: list[str], rejected: list[dict[str, str]]
+    ) -> None:
         key = ack_key(fleet, vehicle)
         pub = self._ack_pubs.get(key)
         if pub is None:
@@ -191,10 +323,15 @@ class Collector:
                 encoding=zenoh.Encoding.APPLICATION_JSON,
             )
             self._ack_pubs[key] = pub
-        payload = json.dumps(
-            {"schema": ACK_SCHEMA, "version": 1, "collector": self.config.name, "ids": ids},
-            separators=(",", ":"),
-        ).encode()
+        msg: dict[str, Any] = {
+            "schema": ACK_SCHEMA,
+            "version": 2 if rejected else 1,
+            "collector": self.config.name,
+            "ids": ids,
+        }
+        if rejected:
+            msg["rejected"] = rejected
+        payload = json.dumps(msg, separators=(",", ":")).encode()
         secret = (self.config.keys or {}).get(f"{fleet}/{vehicle}")
         try:
             if secret is None:
@@ -205,6 +342,7 @@ class Collector:
             self.stats.ack_errors += 1
             return
         self.stats.acked += len(ids)
+        self.stats.nacked += len(rejected)
         self.stats.ack_messages += 1
 
     def _run(self) -> None:
@@ -219,15 +357,25 @@ class Collector:
                     items.append(self._queue.get_nowait())
                 except queue.Empty:
                     break
-            try:
-                self._process(items)
-            except (sqlite3.Error, OSError) as exc:
-                # Disk full, database locked by another tool...: nothing of this batch was
-                # acked, so the edges send it again; keep serving and say why.
-                self.stats.store_errors += 1
-                self.last_error = f"store {self.config.db_path}: {exc}"
-                print(f"railfbg collect: {self.last_error}", file=sys.stderr, flush=True)
-                self._stop.wait(0.5)
+            self._unqueued(sum(len(it[1]) for it in items if it[0]))
+            self._process_guarded(items)
+
+    def _process_guarded(self, items: list[_Item]) -> None:
+        try:
+            self._process(items)
+        except (sqlite3.Error, OSError) as exc:
+            # Disk full, database locked by another tool...: nothing of this batch was
+            # acked, so the edges send it again; keep serving and say why.
+            self.stats.store_errors += 1
+            self._error(f"store {self.config.db_path}: {exc}")
+            self._stop.wait(0.5)
+        except Exception as exc:  # a bug of ours: say so, keep the worker alive
+            self.stats.worker_errors += 1
+            self._error(f"worker: {type(exc).__name__}: {exc}")
+
+    def _error(self, text: str) -> None:
+        self.last_error = text
+        print(f"railfbg collect: {text[:300]}", file=sys.stderr, flush=True)
 
     # -- queries -------------------------------------------------------------------------------
 
@@ -294,20 +442,31 @@ class Collector:
 
     # -- lifecycle -----------------------------------------------------------------------------
 
-    def close(self) -> None:
-        """Finish what is queued, then close the session and the database."""
+    def close(self, timeout_s: float = 3.0) -> None:
+        """Stop intake, finish what is queued within ``timeout_s``, close session and database.
+
+        What is still queued then is left: it was not acked, so the edges send it again.
+        """
+        deadline = time.monotonic() + timeout_s
+        with contextlib.suppress(Exception):
+            for e in self._entities[:1]:  # the subscriber: nothing more comes in
+                e.undeclare()
         self._stop.set()
-        self._thread.join(timeout=10)
-        rest: list[_Item] = []
-        while True:
-            try:
-                rest.append(self._queue.get_nowait())
-            except queue.Empty:
+        self._thread.join(timeout=max(0.1, deadline - time.monotonic()))
+        while not self._thread.is_alive() and time.monotonic() < deadline:
+            rest: list[_Item] = []
+            while len(rest) < self.config.batch_max:
+                try:
+                    rest.append(self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            if not rest:
                 break
-        if rest:
-            self._process(rest)
-        self._session.close()  # type: ignore[no-untyped-call]
-        self.store.close()
+            self._process_guarded(rest)
+        with contextlib.suppress(Exception):
+            self._session.close()  # type: ignore[no-untyped-call]
+        if not self._thread.is_alive():
+            self.store.close()
 
     def __enter__(self) -> Collector:
         return self

@@ -12,6 +12,8 @@ import time
 from dataclasses import asdict
 from typing import Any
 
+DEFAULT_COLLECT_LISTEN = "tcp/127.0.0.1:7447"
+
 
 def add_link_args(p: argparse.ArgumentParser, default_mode: str = "peer") -> None:
     """zenoh session options shared by the commands (passed through to zenoh's config)."""
@@ -58,13 +60,23 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         description=(
             "Subscribe to railfbg/alert/**, validate, store in SQLite keyed by alert id, "
             "acknowledge on railfbg/ack/<fleet>/<vehicle>, and answer railfbg/history/** and "
-            "railfbg/sites/** queries. Runs until SIGINT/SIGTERM; prints its counters as one "
-            "JSON line on exit."
+            "railfbg/sites/** queries. Secure by default: listens on tcp/127.0.0.1:7447 unless "
+            "--listen/--connect say otherwise, and needs --keys (HMAC per vehicle) unless "
+            "--insecure. Runs until SIGINT/SIGTERM; prints its counters as one JSON line on exit."
         ),
     )
     p.add_argument("--db", default="railfbg-alerts.db", help="SQLite file (default: %(default)s)")
     p.add_argument("--name", default="wayside", help="collector name in stats and acks")
-    p.add_argument("--keys", metavar="FILE", help='JSON {"fleet/vehicle": "hex secret"}: HMAC')
+    p.add_argument(
+        "--keys",
+        metavar="FILE",
+        help='vehicle keys, JSON {"fleet/vehicle": "hex secret"} (make one: railfbg keys add)',
+    )
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="accept unsigned alerts (no --keys) and, with --http, marking without credentials",
+    )
     p.add_argument("--site-radius-m", type=float, default=5.0)
     p.add_argument(
         "--stats-interval", type=float, default=0.0, help="print counters every S seconds"
@@ -111,10 +123,16 @@ def cmd_collect(args: argparse.Namespace) -> int:
         keys = load_keys(args.keys) if args.keys else None
         link = link_from_args(args)
         if not (link.listen or link.connect or link.config_file):
-            link.listen = ["tcp/[::]:7447"]
+            # Loopback unless told: a wayside reachable from elsewhere is a deliberate choice.
+            link.listen = [DEFAULT_COLLECT_LISTEN]
         link.to_zenoh()  # surface config errors as CommandError, before anything starts
     except ValueError as exc:
         raise CommandError(str(exc)) from None
+    if keys is None and not args.insecure:
+        raise CommandError(
+            "no vehicle keys: give --keys FILE (make one with `railfbg keys add`) or "
+            "--insecure to accept unsigned alerts from anyone who reaches the port"
+        )
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -134,9 +152,14 @@ def cmd_collect(args: argparse.Namespace) -> int:
         except CommandError:
             collector.close()
             raise
+    signed = (
+        f"signed: yes ({len(keys)} vehicle keys, unsigned alerts refused)"
+        if keys
+        else "signed: NO (--insecure: unsigned alerts accepted from anyone)"
+    )
     print(
-        f"railfbg collect: {args.name} ready, db {args.db}, listen {args.listen or '-'}, "
-        f"connect {args.connect or '-'}, signed {'yes' if keys else 'no'}",
+        f"railfbg collect: {args.name} ready, db {args.db}, listen {link.listen or '-'}, "
+        f"connect {link.connect or '-'}, {signed}",
         file=sys.stderr,
         flush=True,
     )

@@ -9,6 +9,18 @@ Bound and policy: at most ``capacity`` alerts. When a new alert arrives at a ful
 oldest *crack* is evicted; if the outbox holds only breaks, a new crack is refused, and a new break
 evicts the oldest break. So breaks are the last to go. Every eviction is counted per kind in a
 table of the same database, survives restarts, and is reported in health.
+
+Re-sends: each row has ``due_ns``, when it may be sent again; the publisher sets it after every
+send with an exponential back-off (see :mod:`railfbg.alerts.publisher`).
+
+Dead letters: an alert the wayside refused for good (it says why in its ack message, e.g.
+``unknown_vehicle`` or a schema reason) moves to table ``dead_letters`` of the same file with the
+reason: kept, counted in health, listed by ``railfbg alerts --dead-letters --outbox FILE`` and put
+back by ``--requeue`` once the cause is fixed; never resent on its own. An ack of its id (some
+wayside stored it after all) removes it from there too.
+
+Every alert is checked by :func:`~railfbg.alerts.schema.validate_for_outbox` (the collector's
+own parser, on the alert's own bytes) before it is committed.
 """
 
 from __future__ import annotations
@@ -20,7 +32,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from railfbg.alerts.schema import Alert
+from railfbg.alerts.schema import Alert, validate_for_outbox
 
 POLICY = (
     "full: evict oldest crack; when only breaks are held refuse a new crack, "
@@ -36,11 +48,25 @@ CREATE TABLE IF NOT EXISTS outbox (
     payload BLOB NOT NULL,
     created_ns INTEGER NOT NULL,
     last_sent_ns INTEGER NOT NULL DEFAULT 0,
-    attempts INTEGER NOT NULL DEFAULT 0
+    attempts INTEGER NOT NULL DEFAULT 0,
+    due_ns INTEGER NOT NULL DEFAULT 0
 );
 CREATE INDEX IF NOT EXISTS outbox_kind_seq ON outbox (kind, seq);
 CREATE TABLE IF NOT EXISTS counters (name TEXT PRIMARY KEY, value INTEGER NOT NULL);
+CREATE TABLE IF NOT EXISTS dead_letters (
+    seq INTEGER PRIMARY KEY,
+    id TEXT NOT NULL UNIQUE,
+    kind TEXT NOT NULL,
+    key TEXT NOT NULL,
+    payload BLOB NOT NULL,
+    created_ns INTEGER NOT NULL,
+    attempts INTEGER NOT NULL,
+    reason TEXT NOT NULL,
+    detail TEXT NOT NULL,
+    dead_ns INTEGER NOT NULL
+);
 """
+_DUE_INDEX = "CREATE INDEX IF NOT EXISTS outbox_due ON outbox (due_ns, seq)"
 
 
 @dataclass(frozen=True)
@@ -65,6 +91,23 @@ class OutboxStats:
     dropped_crack: int
     dropped_break: int
     refused_crack: int
+    dead_letters: int = 0
+
+
+@dataclass(frozen=True)
+class DeadLetter:
+    """An alert the wayside refused for good, and why (its reason tag and detail)."""
+
+    seq: int
+    id: str
+    kind: str
+    key: str
+    payload: bytes
+    created_ns: int
+    attempts: int
+    reason: str
+    detail: str
+    dead_ns: int
 
 
 class Outbox:
@@ -81,6 +124,10 @@ class Outbox:
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=FULL")
             self._db.executescript(_SCHEMA)
+            cols = {str(r[1]) for r in self._db.execute("PRAGMA table_info(outbox)")}
+            if "due_ns" not in cols:  # a file from before back-off: every row due now
+                self._db.execute("ALTER TABLE outbox ADD COLUMN due_ns INTEGER NOT NULL DEFAULT 0")
+            self._db.execute(_DUE_INDEX)
             self._depth: int = self._db.execute("SELECT COUNT(*) FROM outbox").fetchone()[0]
             self._breaks: int = self._db.execute(
                 "SELECT COUNT(*) FROM outbox WHERE kind='break'"
@@ -124,26 +171,40 @@ class Outbox:
         self._breaks -= 1
         return True
 
-    def add(self, alerts: Sequence[Alert], sent_ns: int | None = None) -> list[Alert]:
+    def add(
+        self, alerts: Sequence[Alert], sent_ns: int | None = None, due_ns: int = 0
+    ) -> list[Alert]:
         """Commit ``alerts`` durably in one transaction; return those now held.
 
         An id already in the outbox is not added twice. ``sent_ns`` marks the rows as sent at that
-        time (the caller publishes right after the commit), so the periodic re-send waits a full
-        interval before sending them again.
+        time (the caller publishes right after the commit) and ``due_ns`` is when they may be sent
+        again. AlertError (nothing committed) if one of them is not a valid alert.
         """
         now = time.time_ns()
         held: list[Alert] = []
+        payloads = [(a, a.to_json()) for a in alerts]
+        for a in alerts:
+            validate_for_outbox(a)
         with self._lock:
             depth, breaks = self._depth, self._breaks
             try:
                 self._db.execute("BEGIN IMMEDIATE")
-                for a in alerts:
+                for a, payload in payloads:
                     if self._depth >= self.capacity and not self._make_room(a.kind):
                         continue
                     cur = self._db.execute(
                         "INSERT OR IGNORE INTO outbox(id, kind, key, payload, created_ns, "
-                        "last_sent_ns, attempts) VALUES(?, ?, ?, ?, ?, ?, ?)",
-                        (a.id, a.kind, a.key, a.to_json(), now, sent_ns or 0, int(bool(sent_ns))),
+                        "last_sent_ns, attempts, due_ns) VALUES(?, ?, ?, ?, ?, ?, ?, ?)",
+                        (
+                            a.id,
+                            a.kind,
+                            a.key,
+                            payload,
+                            now,
+                            sent_ns or 0,
+                            int(bool(sent_ns)),
+                            due_ns,
+                        ),
                     )
                     if cur.rowcount:
                         self._depth += 1
@@ -162,43 +223,142 @@ class Outbox:
         return held
 
     def ack(self, ids: Sequence[str]) -> int:
-        """Remove acknowledged ids; return how many were held (unknown ids are ignored)."""
+        """Remove acknowledged ids (from the dead letters too); return how many the outbox held
+        (unknown ids are ignored)."""
         if not ids:
             return 0
         with self._lock:
             self._db.execute("BEGIN IMMEDIATE")
-            removed = breaks = 0
-            for i in ids:
-                row = self._db.execute("DELETE FROM outbox WHERE id=? RETURNING kind", (i,))
-                for (kind,) in row.fetchall():
-                    removed += 1
-                    breaks += kind == "break"
-            self._db.execute("COMMIT")
+            try:
+                removed = breaks = 0
+                for i in ids:
+                    row = self._db.execute("DELETE FROM outbox WHERE id=? RETURNING kind", (i,))
+                    for (kind,) in row.fetchall():
+                        removed += 1
+                        breaks += kind == "break"
+                self._db.executemany("DELETE FROM dead_letters WHERE id=?", [(i,) for i in ids])
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
             self._depth -= removed
             self._breaks -= breaks
         return removed
 
-    def due(self, sent_before_ns: int, limit: int) -> list[Pending]:
-        """Oldest-first rows last sent before ``sent_before_ns`` (never-sent rows first of all)."""
+    def due(self, now_ns: int, limit: int) -> list[Pending]:
+        """Oldest-first rows due at ``now_ns`` (``due_ns <= now_ns``; never-sent rows are due
+        at once)."""
         with self._lock:
             rows = self._db.execute(
-                "SELECT seq, id, key, payload, attempts FROM outbox WHERE last_sent_ns < ? "
+                "SELECT seq, id, key, payload, attempts FROM outbox WHERE due_ns <= ? "
                 "ORDER BY seq LIMIT ?",
-                (sent_before_ns, limit),
+                (now_ns, limit),
             ).fetchall()
         return [Pending(int(s), str(i), str(k), bytes(p), int(n)) for s, i, k, p, n in rows]
 
-    def mark_sent(self, seqs: Sequence[int], sent_ns: int) -> None:
-        """Record a (re-)send so the next one waits an interval; losing this on a crash is fine."""
-        if not seqs:
+    def mark_sent(self, sent: Sequence[tuple[int, int]], sent_ns: int) -> None:
+        """Record (re-)sends as (seq, due_ns): when each may go again. Losing this on a crash is
+        fine (the row is sent again sooner)."""
+        if not sent:
             return
         with self._lock:
             self._db.execute("BEGIN")
             self._db.executemany(
-                "UPDATE outbox SET last_sent_ns=?, attempts=attempts+1 WHERE seq=?",
-                [(sent_ns, s) for s in seqs],
+                "UPDATE outbox SET last_sent_ns=?, attempts=attempts+1, due_ns=? WHERE seq=?",
+                [(sent_ns, due, s) for s, due in sent],
             )
             self._db.execute("COMMIT")
+
+    def make_due(self, now_ns: int = 0) -> int:
+        """Every row due at ``now_ns`` (the link is back: no reason to wait out a back-off)."""
+        with self._lock:
+            cur = self._db.execute("UPDATE outbox SET due_ns=? WHERE due_ns > ?", (now_ns, now_ns))
+            return int(cur.rowcount)
+
+    def dead_letter(self, refused: Sequence[tuple[str, str, str]]) -> int:
+        """Move (id, reason, detail) rows to the dead letters; return how many were held."""
+        if not refused:
+            return 0
+        now = time.time_ns()
+        moved = breaks = 0
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                for alert_id, reason, detail in refused:
+                    row = self._db.execute(
+                        "DELETE FROM outbox WHERE id=? RETURNING seq, id, kind, key, payload, "
+                        "created_ns, attempts",
+                        (alert_id,),
+                    ).fetchone()
+                    if row is None:
+                        continue
+                    self._db.execute(
+                        "INSERT OR REPLACE INTO dead_letters(seq, id, kind, key, payload, "
+                        "created_ns, attempts, reason, detail, dead_ns) "
+                        "VALUES(?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                        (*row, reason[:64], detail[:300], now),
+                    )
+                    moved += 1
+                    breaks += row[2] == "break"
+                self._bump("dead_lettered", moved)
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            self._depth -= moved
+            self._breaks -= breaks
+        return moved
+
+    def dead_letters(self, limit: int = 10_000) -> list[DeadLetter]:
+        """The dead letters, oldest alert first."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT seq, id, kind, key, payload, created_ns, attempts, reason, detail, "
+                "dead_ns FROM dead_letters ORDER BY seq LIMIT ?",
+                (limit,),
+            ).fetchall()
+        return [
+            DeadLetter(int(s), str(i), str(k), str(key), bytes(p), int(c), int(a), str(r),
+                       str(d), int(t))
+            for s, i, k, key, p, c, a, r, d, t in rows
+        ]  # fmt: skip
+
+    def requeue(self, ids: Sequence[str] | None = None) -> int:
+        """Put dead letters (all, or these ids) back into the outbox, due now; return how many.
+
+        They keep their place in the order (their original seq) and count against the
+        capacity like any alert (the policy may evict cracks to make room).
+        """
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                where, args = ("", []) if ids is None else (
+                    f" WHERE id IN ({','.join('?' * len(ids))})", list(ids)
+                )  # fmt: skip
+                rows = self._db.execute(
+                    "SELECT seq, id, kind, key, payload, created_ns FROM dead_letters"
+                    + where
+                    + " ORDER BY seq",
+                    args,
+                ).fetchall()
+                n = 0
+                for seq, alert_id, kind, key, payload, created in rows:
+                    if self._depth >= self.capacity and not self._make_room(kind):
+                        continue
+                    self._db.execute(
+                        "INSERT OR IGNORE INTO outbox(seq, id, kind, key, payload, created_ns, "
+                        "due_ns) VALUES(?, ?, ?, ?, ?, ?, 0)",
+                        (seq, alert_id, kind, key, payload, created),
+                    )
+                    self._db.execute("DELETE FROM dead_letters WHERE seq=?", (seq,))
+                    self._depth += 1
+                    self._breaks += kind == "break"
+                    n += 1
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+        return n
 
     def ids(self) -> list[str]:
         """Ids held, oldest first."""
@@ -210,6 +370,7 @@ class Outbox:
         with self._lock:
             counters = dict(self._db.execute("SELECT name, value FROM counters").fetchall())
             (oldest,) = self._db.execute("SELECT MIN(created_ns) FROM outbox").fetchone()
+            (dead,) = self._db.execute("SELECT COUNT(*) FROM dead_letters").fetchone()
         return OutboxStats(
             depth=self._depth,
             breaks=self._breaks,
@@ -218,4 +379,5 @@ class Outbox:
             dropped_crack=int(counters.get("dropped_crack", 0)),
             dropped_break=int(counters.get("dropped_break", 0)),
             refused_crack=int(counters.get("refused_crack", 0)),
+            dead_letters=int(dead),
         )

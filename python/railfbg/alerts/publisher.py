@@ -8,15 +8,28 @@ collector commit, not per alert, which is what makes thousands per second possib
 through zenohd routers like any other sample, and it needs no request state on the edge: a lost
 ack only means the alert is sent again, and the collector stores an id once and acks it again.
 
-Re-sending: a background thread sends outbox rows again, oldest first, when they have waited
-``resend_interval_s`` without an ack, and at once when a wayside subscriber appears (zenoh's
-matching status going true is our "link is back").
+Re-sending: a background thread sends outbox rows again, oldest first, when they are due, and
+makes every row due at once when a wayside subscriber appears (zenoh's matching status going
+true is our "link is back"). After its n-th send without an ack a row waits
+``min(resend_max_s, resend_interval_s * 2**(n-1))``, of which the second half is random (equal
+jitter: cars that lost the link together do not come back in step). What goes out is clocked
+by the acks, like TCP's window: at most ``window`` alerts are in flight (sent, not yet acked);
+the window grows by what is acked and halves when an ack does not come within the current
+back-off, between ``resend_batch_min`` and ``resend_batch``; so a backlog drains at the rate the
+link and the collector take, not in a storm of resends.
+
+Refusals for good: an ack message may list ``rejected`` ids with a reason (see
+:mod:`railfbg.alerts.collector`); those rows move to the outbox's dead letters. Only a signed
+message is believed (when the edge has a secret), with one exception: ``unknown_vehicle`` comes
+from a collector that has no key for this car and so cannot sign; believing it moves alerts
+aside (kept, counted in health, requeued by ``railfbg alerts --requeue``), it never deletes one.
 """
 
 from __future__ import annotations
 
 import functools
 import json
+import random
 import sqlite3
 import threading
 import time
@@ -29,7 +42,16 @@ import zenoh
 
 from railfbg.alerts.link import LinkConfig
 from railfbg.alerts.outbox import POLICY, Outbox
-from railfbg.alerts.schema import SIDES, Alert, ack_key, alert_key, check_segment, health_key
+from railfbg.alerts.schema import (
+    _ID,
+    PERMANENT_REASONS,
+    SIDES,
+    Alert,
+    ack_key,
+    alert_key,
+    check_segment,
+    health_key,
+)
 from railfbg.alerts.signing import sign, verify
 
 HEALTH_SCHEMA = "railfbg.health"
@@ -37,7 +59,11 @@ HEALTH_SCHEMA = "railfbg.health"
 
 @dataclass
 class PublisherConfig:
-    """Edge settings. Intervals in seconds; ``secret`` is the vehicle's HMAC key (None: unsigned)."""
+    """Edge settings. Intervals in seconds; ``secret`` is the vehicle's HMAC key (None: unsigned).
+
+    Back-off: the first resend after ``resend_interval_s``, doubling up to ``resend_max_s``.
+    In flight at once: ``resend_batch_min`` .. ``resend_batch`` alerts (see the module doc).
+    """
 
     fleet: str
     vehicle: str
@@ -45,7 +71,9 @@ class PublisherConfig:
     link: LinkConfig = field(default_factory=LinkConfig)
     outbox_capacity: int = 10_000
     resend_interval_s: float = 2.0
+    resend_max_s: float = 60.0
     resend_batch: int = 2000
+    resend_batch_min: int = 50
     heartbeat_interval_s: float = 1.0
     secret: bytes | None = None
 
@@ -61,6 +89,26 @@ class Counters:
     rejected_acks: int = 0
     send_errors: int = 0
     session_errors: int = 0
+    dead_lettered: int = 0
+    window: int = 0
+
+
+def _refusals(raw: Any) -> list[tuple[str, str, str]]:
+    """The ``rejected`` part of an ack message as (id, reason, detail); TypeError if malformed."""
+    if not isinstance(raw, list):
+        raise TypeError("rejected must be a list")
+    out: list[tuple[str, str, str]] = []
+    for r in raw:
+        if not isinstance(r, dict):
+            raise TypeError("rejected entries must be objects")
+        alert_id, reason = r.get("id"), r.get("reason")
+        if not isinstance(alert_id, str) or not _ID.match(alert_id):
+            raise TypeError("rejected id must be an alert id")
+        if not isinstance(reason, str) or reason not in PERMANENT_REASONS:
+            continue  # a reason this edge does not know as final: keep resending
+        detail = r.get("detail")
+        out.append((alert_id, reason, detail[:300] if isinstance(detail, str) else ""))
+    return out
 
 
 class Publisher:
@@ -88,6 +136,10 @@ class Publisher:
         self._matching = False  # a wayside subscriber matches one of our alert keys
         self._side_matching: dict[str, bool] = {}
         self._force_resend = True  # whatever a previous run left in the outbox goes first
+        # Ack-clocked window (module doc): ids sent and not yet acked -> when each times out.
+        self._inflight: dict[str, float] = {}
+        self._window = max(config.resend_batch_min, min(config.resend_batch, 200))
+        self._rng = random.Random()
         self.last_error: str | None = None
         # Called on zenoh's thread with the ids of every verified ack (e.g. for latency figures).
         self.on_ack: Callable[[list[str]], None] | None = None
@@ -146,29 +198,53 @@ class Publisher:
         self._matching = matching
 
     def _on_ack(self, sample: zenoh.Sample) -> None:
-        payload = sample.payload.to_bytes()
-        att = sample.attachment.to_bytes() if sample.attachment is not None else None
-        secret = self.config.secret
-        if secret is not None and not verify(secret, str(sample.key_expr), payload, att):
-            # A forged ack would make us delete an alert the wayside never stored.
-            self.counters.rejected_acks += 1
-            return
         try:
-            msg = json.loads(payload)
-            ids = msg["ids"]
+            self._handle_ack(sample.payload.to_bytes(), sample.attachment, str(sample.key_expr))
+        except Exception as exc:  # on zenoh's thread: one odd message must not stop the acks
+            self.counters.rejected_acks += 1
+            self.last_error = f"ack: {type(exc).__name__}: {exc}"
+
+    def _handle_ack(self, payload: bytes, attachment: Any, key: str) -> None:
+        att = attachment.to_bytes() if attachment is not None else None
+        secret = self.config.secret
+        signed = secret is None or verify(secret, key, payload, att)
+        try:
+            msg = json.loads(payload) if len(payload) <= 1 << 20 else None
+            ids = msg["ids"] if isinstance(msg, dict) else None
             if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
                 raise TypeError("ids must be a list of strings")
-        except (ValueError, KeyError, TypeError):
+            refused = _refusals(msg.get("rejected", []))
+        except (ValueError, KeyError, TypeError, RecursionError):
             self.counters.rejected_acks += 1
             return
+        if not signed:
+            # A forged ack would make us delete an alert the wayside never stored; only an
+            # unknown_vehicle refusal may come unsigned (module doc).
+            refused = [r for r in refused if r[1] == "unknown_vehicle"]
+            if not refused or ids:
+                self.counters.rejected_acks += 1
+            if not refused:
+                return
+            ids = []
         self.counters.acks_received += 1
         try:
-            self.counters.acked += self.outbox.ack(ids)
+            if ids:
+                self.counters.acked += self.outbox.ack(ids)
+            if refused:
+                self.counters.dead_lettered += self.outbox.dead_letter(refused)
         except sqlite3.Error as exc:  # the ids stay; a later ack of the re-send removes them
             self.last_error = f"outbox {self.outbox.path}: ack: {exc}"
             return
+        with self._lock:
+            for i in ids:
+                self._inflight.pop(i, None)
+            for r in refused:
+                self._inflight.pop(r[0], None)
+            # Additive growth by what came back (TCP's slow start): the link takes this much.
+            self._window = min(self.config.resend_batch, self._window + len(ids))
+        self._wake.set()  # room in the window: the resend loop may send more
         hook = self.on_ack
-        if hook is not None:
+        if hook is not None and ids:
             hook(ids)
 
     # -- publishing ----------------------------------------------------------------------------
@@ -204,40 +280,70 @@ class Publisher:
         return bool(self.publish_many([alert]))
 
     def publish_many(self, alerts: Sequence[Alert]) -> int:
-        """Commit several alerts in one transaction (one fsync), then publish each; count held."""
+        """Commit several alerts in one transaction (one fsync), then publish each; count held.
+
+        AlertError (nothing committed) if one is not a valid alert: the collector's own check.
+        """
         for a in alerts:
             self._check(a)
-        held = self.outbox.add(alerts, sent_ns=time.time_ns())
+        now = time.time_ns()
+        held = self.outbox.add(alerts, sent_ns=now, due_ns=now + self._backoff_ns(1))
+        timeout = time.monotonic() + self.config.resend_interval_s
         for a in held:
             if self._send(a.key, a.to_json()):
                 self.counters.published += 1
+                with self._lock:
+                    self._inflight[a.id] = timeout
         return len(held)
 
+    def _backoff_ns(self, attempts: int) -> int:
+        """Wait after the ``attempts``-th send: capped doubling, second half random (ns)."""
+        cfg = self.config
+        b = min(cfg.resend_max_s, cfg.resend_interval_s * 2.0 ** min(max(attempts - 1, 0), 30))
+        return int((b / 2 + self._rng.random() * b / 2) * 1e9)
+
+    def _room(self) -> int:
+        """How many more may go now: the window less what is in flight (expiring the late)."""
+        now = time.monotonic()
+        with self._lock:
+            late = [i for i, t in self._inflight.items() if t < now]
+            for i in late:
+                del self._inflight[i]
+            if late:  # losses: the link (or the collector) takes less than we sent
+                self._window = max(self.config.resend_batch_min, self._window // 2)
+            self.counters.window = self._window
+            return max(0, self._window - len(self._inflight))
+
     def resend_due(self) -> int:
-        """Send again what has waited an interval without ack (all of it after a reconnect)."""
+        """Send what is due (all of it after a reconnect), as far as the window allows."""
         now = time.time_ns()
-        interval_s = self.config.resend_interval_s
-        if not self._matching:
-            # No wayside is listening: puts would be dropped. The matching edge triggers a full
-            # re-send when one appears; this slow fallback covers a matching status that a
-            # router topology might not report.
-            interval_s *= 10
-        cutoff = now - int(interval_s * 1e9)
         if self._force_resend:
             self._force_resend = False
-            cutoff = now
-        sent = 0
-        while not self._stop.is_set():
-            rows = self.outbox.due(cutoff, self.config.resend_batch)
-            if not rows:
+            self.outbox.make_due(now)
+        if not self._matching and self._inflight:
+            # No wayside is listening: puts would be dropped. The matching edge makes all due
+            # when one appears; a trickle (the back-off's own pace, one batch in flight) still
+            # covers a matching status that a router topology might not report.
+            return 0
+        room = self._room()
+        if room <= 0:
+            return 0
+        rows = self.outbox.due(now, room)
+        if not rows:
+            return 0
+        sent_ns = time.time_ns()
+        ok: list[tuple[int, int]] = []
+        timeout = time.monotonic()
+        for r in rows:
+            if self._stop.is_set() or not self._send(r.key, r.payload):
                 break
-            ok = [r.seq for r in rows if self._send(r.key, r.payload)]
-            self.outbox.mark_sent([r.seq for r in rows], time.time_ns())
-            sent += len(ok)
-            if len(ok) < len(rows) or len(rows) < self.config.resend_batch:
-                break
-        self.counters.resent += sent
-        return sent
+            wait = self._backoff_ns(r.attempts + 1)
+            ok.append((r.seq, sent_ns + wait))
+            with self._lock:
+                self._inflight[r.id] = timeout + wait / 1e9
+        self.outbox.mark_sent(ok, sent_ns)
+        self.counters.resent += len(ok)
+        return len(ok)
 
     # -- health --------------------------------------------------------------------------------
 
@@ -265,6 +371,7 @@ class Publisher:
                 "dropped_crack": st.dropped_crack,
                 "dropped_break": st.dropped_break,
                 "refused_crack": st.refused_crack,
+                "dead_letters": st.dead_letters,
                 "policy": POLICY,
             },
             "last_error": self.last_error,

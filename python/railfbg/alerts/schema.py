@@ -376,14 +376,16 @@ def _depth_ok(v: Any, limit: int) -> bool:
     return True
 
 
-def _lifecycle(d: dict[str, Any], alert_id: str) -> tuple[str, str | None]:
+def _lifecycle(
+    d: dict[str, Any], alert_id: str, id_pattern: re.Pattern[str] = _ID
+) -> tuple[str, str | None]:
     """``stage`` and ``revises`` of a decoded alert, checked against each other and the id."""
     stage = d.get("stage", "final")  # absent = a version-1 sender = an ordinary final alert
     if not isinstance(stage, str) or stage not in STAGES:
         raise AlertError("bad_field", f"stage must be one of {STAGES}, got {stage!r}")
     revises = d.get("revises")
     if revises is not None:
-        if not isinstance(revises, str) or not _ID.match(revises):
+        if not isinstance(revises, str) or not id_pattern.match(revises):
             raise AlertError("bad_field", f"revises must be 1-{MAX_TEXT} of A-Z a-z 0-9 _ . : -")
         if revises == alert_id:
             raise AlertError("bad_field", f"revises {revises!r} is the alert's own id")
@@ -432,7 +434,7 @@ def _excerpt(d: dict[str, Any]) -> Excerpt:
     return Excerpt(fs, t0, tuple(float(s) for s in samples))
 
 
-def alert_from_dict(d: Any) -> Alert:
+def alert_from_dict(d: Any, *, stored: bool = False) -> Alert:
     """Validate a decoded JSON object and build an :class:`Alert`; AlertError if it is not one.
 
     Bounds (SI units): ``version`` 1..1000; ``id`` and ``revises`` 1-128 of
@@ -441,13 +443,17 @@ def alert_from_dict(d: Any) -> Alert:
     2000-01-01..2100-01-01 UTC; ``position.odometer_m`` +-1e9 m; lat/lon WGS84; ``speed_mps``
     0..200; ``excerpt.fs_hz`` 0..1e7 Hz; ``excerpt.t0_ns`` int64; <= 1024 samples within
     +-1e6 m/s^2; at most 32 unknown fields nested at most 8 deep. Raises only AlertError.
+
+    ``stored``: reading back what a store holds, where a collector before version 3 may have
+    kept ids of any 1-128 printable characters; those are accepted then, never on the wire.
     """
+    id_pattern = _PRINTABLE if stored else _ID
     if not isinstance(d, dict):
         raise AlertError("bad_type", f"alert must be a JSON object, got {type(d).__name__}")
     if d.get("schema") != SCHEMA:
         raise AlertError("bad_schema", f"schema must be {SCHEMA!r}, got {_shown(d.get('schema'))}")
     version = _integer(d, "version", lo=1, hi=MAX_VERSION)
-    alert_id = _text(d, "id", _ID)
+    alert_id = _text(d, "id", id_pattern)
     fleet, vehicle = _text(d, "fleet", _SEGMENT), _text(d, "vehicle", _SEGMENT)
     side, kind = _text(d, "side"), _text(d, "kind")
     if side not in SIDES:
@@ -474,7 +480,7 @@ def alert_from_dict(d: Any) -> Alert:
     if speed < 0:
         raise AlertError("bad_field", f"speed_mps must be >= 0, got {speed}")
     excerpt = _excerpt(d)
-    stage, revises = _lifecycle(d, alert_id)
+    stage, revises = _lifecycle(d, alert_id, id_pattern)
     extra = {k: v for k, v in d.items() if k not in _KNOWN_FIELDS}
     if len(extra) > MAX_EXTRA_FIELDS:
         raise AlertError("bad_field", f"{len(extra)} unknown fields > {MAX_EXTRA_FIELDS}")

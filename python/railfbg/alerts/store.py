@@ -343,7 +343,7 @@ class AlertStore:
                 "ORDER BY a.detected_ns, a.id LIMIT ?",
                 [*args, flt.limit],
             ).fetchall()
-        return [StoredAlert(alert_from_dict(json.loads(p)), by) for p, by in rows]
+        return [StoredAlert(alert_from_dict(json.loads(p), stored=True), by) for p, by in rows]
 
     def ids(self) -> list[str]:
         """All stored ids."""

@@ -82,14 +82,20 @@ def server_from_args(args: argparse.Namespace, db_path: str, site_radius_m: floa
         site_radius_m=site_radius_m,
         allowed_hosts=[h.lower() for h in args.http_allow_host],
         access_log=args.http_access_log,
+        insecure=bool(getattr(args, "insecure", False)),
     )
     try:
         server = DashboardServer(cfg)
     except (OSError, ValueError) as exc:
         raise CommandError(f"dashboard: {exc}") from None
-    auth = "basic" if basic else "bearer token" if token else "none"
+    auth = {
+        "basic": "basic",
+        "bearer": "bearer token",
+        "open": "NONE (--insecure: anyone who reaches it may mark)",
+        "disabled": "disabled (no token; give --http-token-file or --insecure)",
+    }[server.marking]
     print(
-        f"railfbg dashboard: serving {server.url} (db {db_path}, marking auth: {auth})",
+        f"railfbg dashboard: serving {server.url} (db {db_path}, marking: {auth})",
         file=sys.stderr,
         flush=True,
     )
@@ -116,6 +122,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     p.add_argument("--db", required=True, help="SQLite file written by railfbg collect")
     p.add_argument("--site-radius-m", type=float, default=5.0, help="site grouping distance (m)")
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="allow marking without credentials (default: marking needs a token or basic auth)",
+    )
     add_http_args(p, default="127.0.0.1:8080")
     p.set_defaults(handler=cmd_dashboard)
 

@@ -8,8 +8,9 @@ Safe by default:
 
 - binds to 127.0.0.1 unless told otherwise; bound to loopback, a request whose ``Host`` is not a
   loopback name is refused (403), which stops DNS-rebinding pages from reading the API;
-- marking a site can require a bearer token and/or HTTP basic credentials (compared in constant
-  time); a POST must be ``application/json`` and, if the browser says where it comes from
+- marking a site requires a bearer token and/or HTTP basic credentials (compared in constant
+  time); with neither configured marking is refused (403) unless the server was started
+  ``insecure`` (then anyone who reaches it may mark); a POST must be ``application/json`` and, if the browser says where it comes from
   (``Origin``), come from this server: a form on another site cannot mark anything;
 - every response carries ``X-Content-Type-Options: nosniff`` and a Content-Security-Policy that
   allows only this server's own script and style, so even a value that slipped through as markup
@@ -61,7 +62,8 @@ _LOOPBACK_NAMES = {"localhost", "127.0.0.1", "::1"}
 
 @dataclass
 class DashboardConfig:
-    """Where to serve what. ``token``/``basic`` (user, password): required to mark sites.
+    """Where to serve what. ``token``/``basic`` (user, password): required to mark sites;
+    with neither, marking is disabled unless ``insecure`` (then open to anyone).
 
     ``poll_s`` is how often the change feed looks at the store (s); ``sse_max_s`` how long one
     event stream lasts before the browser reconnects (bounds the threads a forgotten tab holds).
@@ -78,6 +80,7 @@ class DashboardConfig:
     sse_max_s: float = 300.0
     max_streams: int = 32
     access_log: bool = False
+    insecure: bool = False
 
 
 class DashboardServer:
@@ -117,9 +120,23 @@ class DashboardServer:
         return f"http://{'[' + host + ']' if ':' in host else host}:{self.port}/"
 
     @property
-    def auth_required(self) -> bool:
-        """Whether marking needs credentials."""
+    def has_credentials(self) -> bool:
+        """Whether a token or basic credentials are configured."""
         return self.config.token is not None or self.config.basic is not None
+
+    @property
+    def auth_required(self) -> bool:
+        """Whether marking needs credentials (always, unless started ``insecure`` without any)."""
+        return self.has_credentials or not self.config.insecure
+
+    @property
+    def marking(self) -> str:
+        """How marking is guarded: "basic", "bearer", "open" (insecure) or "disabled"."""
+        if self.config.basic is not None:
+            return "basic"
+        if self.config.token is not None:
+            return "bearer"
+        return "open" if self.config.insecure else "disabled"
 
     def start(self) -> DashboardServer:
         """Serve on a daemon thread; returns self."""
@@ -153,8 +170,8 @@ class DashboardServer:
 
     def authorized(self, header: str | None) -> bool:
         """Whether an ``Authorization`` header grants marking."""
-        if not self.auth_required:
-            return True
+        if not self.has_credentials:
+            return self.config.insecure
         if not header:
             return False
         scheme, _, cred = header.partition(" ")
@@ -373,6 +390,7 @@ class _Handler(BaseHTTPRequestHandler):
                 "seq": seq,
                 "labels": label_n,
                 "auth_required": self.app.auth_required,
+                "marking": self.app.marking,
                 "auth_scheme": "basic"
                 if self.app.config.basic is not None
                 else "bearer"
@@ -410,6 +428,12 @@ class _Handler(BaseHTTPRequestHandler):
 
     def label_site(self, args: list[str], params: dict[str, list[str]]) -> None:
         api._only(params, set())
+        if self.app.marking == "disabled":
+            raise api.ApiError(
+                403,
+                "marking is disabled: start the dashboard with --http-token-file, "
+                "--http-basic-auth-file or --insecure",
+            )
         if not self.app.authorized(self.headers.get("Authorization")):
             raise api.ApiError(401, "marking a site needs credentials (bearer token or basic)")
         origin = self.headers.get("Origin")

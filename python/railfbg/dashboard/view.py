@@ -281,4 +281,4 @@ class FleetView:
             ).fetchone()
         if found is None:
             return None
-        return row, alert_from_dict(json.loads(found[0]))
+        return row, alert_from_dict(json.loads(found[0]), stored=True)
