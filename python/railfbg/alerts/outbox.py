@@ -182,9 +182,9 @@ class Outbox:
         """
         now = time.time_ns()
         held: list[Alert] = []
-        payloads = [(a, a.to_json()) for a in alerts]
         for a in alerts:
             validate_for_outbox(a)
+        payloads = [(a, a.to_json()) for a in alerts]
         with self._lock:
             depth, breaks = self._depth, self._breaks
             try:
