@@ -31,7 +31,7 @@ from alerts_helpers.harness import (
     wait_until,
 )
 from railfbg.alerts import Outbox
-from railfbg.alerts.schema import AlertError, parse_alert, validate_for_outbox
+from railfbg.alerts.schema import AlertError, parse_alert
 from railfbg.alerts.signing import sign
 
 SECRET = bytes(range(32))
@@ -164,7 +164,7 @@ def test_after_each_poison_a_good_alert_is_stored_and_acked(
 def test_sigterm_stops_the_collector_with_poison_queued(
     collector: tuple[Any, Path, int], name: str, payload: bytes
 ) -> None:
-    proc, db, port = collector
+    proc, _db, port = collector
     with session(endpoint(port)) as s:
         pub = s.declare_publisher(KEY, congestion_control=zenoh.CongestionControl.BLOCK)
         wait_until(lambda: bool(pub.matching_status.matching), 10, "the collector")

@@ -6,10 +6,9 @@ fills it; the server runs in this process on port 0 and is spoken to with ``http
 
 from __future__ import annotations
 
-import dataclasses
-
 import base64
 import csv
+import dataclasses
 import http.client
 import io
 import json

@@ -19,6 +19,7 @@ from railfbg import __version__
 COMMAND_MODULES: tuple[str, ...] = (
     "railfbg.ingest.commands",
     "railfbg.alerts.commands",
+    "railfbg.alerts.keys",
     "railfbg.sim.commands",
     "railfbg.dashboard.commands",
     "railfbg.vehicle.commands",

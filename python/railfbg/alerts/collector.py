@@ -27,6 +27,7 @@ concludes it, or null), and sites are built from the alerts that stand
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
 import queue
@@ -34,7 +35,6 @@ import sqlite3
 import sys
 import threading
 import time
-import collections
 from collections import Counter
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field, replace
@@ -67,6 +67,8 @@ STATS_PREFIX = "railfbg/stats/collector"
 @dataclass
 class CollectorConfig:
     """Wayside settings. ``keys`` maps "<fleet>/<vehicle>" to its HMAC secret; None: unsigned.
+    ``old_keys``: secrets still accepted during a rotation (an alert signed with one is acked
+    with the same one, so a car not yet given its new secret still gets its acks).
 
     ``site_radius_m`` is the grouping distance of the fleet view (metres). The intake queue
     holds at most ``queue_max`` samples and ``queue_max_bytes`` of payload (32 MiB): beyond
@@ -77,6 +79,7 @@ class CollectorConfig:
     link: LinkConfig = field(default_factory=LinkConfig)
     name: str = "wayside"
     keys: dict[str, bytes] | None = None
+    old_keys: dict[str, list[bytes]] = field(default_factory=dict)
     batch_max: int = 2000
     queue_max: int = 200_000
     queue_max_bytes: int = 32 << 20
@@ -211,18 +214,27 @@ class Collector:
             self._rejected[reason] += 1
             self.stats.rejected = dict(self._rejected)
 
-    def _validate(self, key: str, payload: bytes, att: bytes | None, is_put: bool) -> Alert:
+    def _validate(
+        self, key: str, payload: bytes, att: bytes | None, is_put: bool
+    ) -> tuple[Alert, bytes | None]:
+        """The alert and the secret that verified it (None: unsigned collector)."""
         if not is_put:
             raise AlertError("not_put", f"{key}: a delete is not an alert")
         fleet, vehicle, side = parse_alert_key(key)
         if len(payload) > MAX_PAYLOAD_BYTES:
             raise AlertError("oversized", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
         keys = self.config.keys
+        used: bytes | None = None
         if keys is not None:
-            secret = keys.get(f"{fleet}/{vehicle}")
+            name = f"{fleet}/{vehicle}"
+            secret = keys.get(name)
             if secret is None:
-                raise AlertError("unknown_vehicle", f"no key for {fleet}/{vehicle}")
-            if not verify(secret, key, payload, att):
+                raise AlertError("unknown_vehicle", f"no key for {name}")
+            for s in (secret, *self.config.old_keys.get(name, ())):
+                if verify(s, key, payload, att):
+                    used = s
+                    break
+            else:
                 raise AlertError("bad_signature", f"{key}: missing or wrong HMAC")
         alert = parse_alert(payload)
         if (alert.fleet, alert.vehicle, alert.side) != (fleet, vehicle, side):
@@ -230,10 +242,11 @@ class Collector:
                 "key_mismatch",
                 f"alert {alert.id} says {alert.fleet}/{alert.vehicle}/{alert.side}, key {key}",
             )
-        return alert
+        return alert, used
 
     def _process(self, items: list[_Item]) -> None:
         good: list[Alert] = []
+        signed_with: list[bytes | None] = []
         rejections: list[_Rejection] = []
         nacks: dict[tuple[str, str], list[dict[str, str]]] = {}
         rejections.extend(self._take_early())
@@ -243,7 +256,9 @@ class Collector:
                 continue  # a wake-up marker
             n_received += 1
             try:
-                good.append(self._validate(key, payload, att, is_put))
+                alert, used = self._validate(key, payload, att, is_put)
+                good.append(alert)
+                signed_with.append(used)
             except Exception as exc:  # the guard: whatever one payload raises stays with it
                 reason, detail = _reason(exc)
                 rejections.append((key, reason, detail, len(payload)))
@@ -252,16 +267,18 @@ class Collector:
         self.stats.received += n_received
         for _, reason, _, _ in rejections:
             self._reject(reason)
-        n_new = sum(fresh)
-        self.stats.stored += n_new
-        self.stats.duplicates += len(fresh) - n_new
-        # Duplicates are acked again: their first ack may be what was lost.
-        by_vehicle: dict[tuple[str, str], list[str]] = {}
-        for a, ok in zip(good, fresh, strict=True):
+        self.stats.stored += sum(f is True for f in fresh)
+        self.stats.duplicates += sum(f is False for f in fresh)
+        # Duplicates are acked again: their first ack may be what was lost. One ack message per
+        # vehicle and secret (two only while a rotation is under way).
+        acks: dict[tuple[str, str, bytes | None], list[str]] = {}
+        for a, ok, used in zip(good, fresh, signed_with, strict=True):
             if ok is not None:
-                by_vehicle.setdefault((a.fleet, a.vehicle), []).append(a.id)
-        for fv in set(by_vehicle) | set(nacks):
-            self._ack(fv[0], fv[1], by_vehicle.get(fv, []), nacks.get(fv, []))
+                acks.setdefault((a.fleet, a.vehicle, used), []).append(a.id)
+        for (fleet, vehicle, used), ids in acks.items():
+            self._ack(fleet, vehicle, ids, nacks.pop((fleet, vehicle), []), used)
+        for (fleet, vehicle), refused in nacks.items():
+            self._ack(fleet, vehicle, [], refused, None)
 
     def _insert(self, good: list[Alert], rejections: list[_Rejection]) -> list[bool | None]:
         """Store a batch in one commit; if something in it makes the store raise other than
@@ -282,8 +299,7 @@ class Collector:
             except (sqlite3.OperationalError, OSError):
                 raise
             except Exception as exc:
-                reason, detail = _reason(exc)
-                rejections.append((a.key, "invalid", f"{a.id}: {detail}", 0))
+                rejections.append((a.key, "invalid", f"{a.id}: {_reason(exc)[1]}", 0))
                 out.append(None)
         self.store.insert([], rejections)
         return out
@@ -310,8 +326,15 @@ class Collector:
             nacks.setdefault((fleet, vehicle), []).append({"id": alert_id, "reason": reason})
 
     def _ack(
-        self, fleet: str, vehicle: str, ids: list[str], rejected: list[dict[str, str]]
+        self,
+        fleet: str,
+        vehicle: str,
+        ids: list[str],
+        rejected: list[dict[str, str]],
+        secret: bytes | None,
     ) -> None:
+        """Ack ``ids`` and tell ``rejected``, signed with ``secret`` (None: the vehicle's
+        current one, if it has one)."""
         key = ack_key(fleet, vehicle)
         pub = self._ack_pubs.get(key)
         if pub is None:
@@ -332,7 +355,8 @@ class Collector:
         if rejected:
             msg["rejected"] = rejected
         payload = json.dumps(msg, separators=(",", ":")).encode()
-        secret = (self.config.keys or {}).get(f"{fleet}/{vehicle}")
+        if secret is None:
+            secret = (self.config.keys or {}).get(f"{fleet}/{vehicle}")
         try:
             if secret is None:
                 pub.put(payload)

@@ -98,6 +98,17 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--db", help="SQLite file written by railfbg collect")
     p.add_argument("--sites", action="store_true", help="group into sites (fleet view)")
     p.add_argument("--rejected", action="store_true", help="list the latest rejections")
+    p.add_argument(
+        "--dead-letters",
+        action="store_true",
+        help="list the alerts an edge's outbox (--outbox) holds as refused for good",
+    )
+    p.add_argument(
+        "--requeue",
+        action="store_true",
+        help="with --dead-letters: put them back in the outbox (sent when the edge runs)",
+    )
+    p.add_argument("--outbox", metavar="FILE", help="an edge's outbox file (railfbg run)")
     p.add_argument("--json", action="store_true", help="JSON lines instead of a table")
     p.add_argument("--fleet")
     p.add_argument("--vehicle")
@@ -116,11 +127,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def cmd_collect(args: argparse.Namespace) -> int:
     """Run the collector until interrupted."""
     from railfbg.alerts.collector import Collector, CollectorConfig
-    from railfbg.alerts.signing import load_keys
+    from railfbg.alerts.signing import load_key_ring
     from railfbg.cli import CommandError
 
     try:
-        keys = load_keys(args.keys) if args.keys else None
+        ring = load_key_ring(args.keys) if args.keys else None
+        keys = None if ring is None else {name: r[0] for name, r in ring.items()}
+        old_keys = {} if ring is None else {name: r[1:] for name, r in ring.items() if r[1:]}
         link = link_from_args(args)
         if not (link.listen or link.connect or link.config_file):
             # Loopback unless told: a wayside reachable from elsewhere is a deliberate choice.
@@ -136,7 +149,9 @@ def cmd_collect(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    cfg = CollectorConfig(args.db, link, args.name, keys, site_radius_m=args.site_radius_m)
+    cfg = CollectorConfig(
+        args.db, link, args.name, keys, old_keys=old_keys, site_radius_m=args.site_radius_m
+    )
     try:
         collector = Collector(cfg)
     except (OSError, ValueError) as exc:
@@ -153,7 +168,9 @@ def cmd_collect(args: argparse.Namespace) -> int:
             collector.close()
             raise
     signed = (
-        f"signed: yes ({len(keys)} vehicle keys, unsigned alerts refused)"
+        f"signed: yes ({len(keys)} vehicle keys"
+        + (f", {len(old_keys)} rotating" if old_keys else "")
+        + ", unsigned alerts refused)"
         if keys
         else "signed: NO (--insecure: unsigned alerts accepted from anyone)"
     )
@@ -234,6 +251,47 @@ def _remote(args: argparse.Namespace, prefix: str) -> list[dict[str, Any]]:
     return out
 
 
+def _dead_letters(args: argparse.Namespace) -> int:
+    """``railfbg alerts --dead-letters --outbox FILE [--requeue]``."""
+    from pathlib import Path
+
+    from railfbg.alerts.outbox import Outbox
+    from railfbg.cli import CommandError
+
+    if not args.outbox:
+        raise CommandError("--dead-letters needs --outbox FILE (the edge's outbox)")
+    if not args.dead_letters:
+        raise CommandError("--requeue goes with --dead-letters")
+    path = Path(args.outbox)
+    if not path.is_file():
+        raise CommandError(f"{path}: no such outbox file")
+    try:
+        ob = Outbox(path)
+    except OSError as exc:
+        raise CommandError(str(exc)) from None
+    try:
+        dead = ob.dead_letters(args.limit)
+        if args.requeue:
+            n = ob.requeue([d.id for d in dead])
+            print(f"{path}: {n} dead letter(s) put back in the outbox")
+            return 0
+    finally:
+        ob.close()
+    if args.json:
+        for d in dead:
+            row = {k: v for k, v in asdict(d).items() if k != "payload"}
+            print(json.dumps(row))
+        return 0
+    _table(
+        [
+            [_fmt_ns(d.dead_ns), d.reason, d.kind, d.key, str(d.attempts), d.id, d.detail]
+            for d in dead
+        ],
+        ["refused", "reason", "kind", "key", "sends", "id", "detail"],
+    )
+    return 0
+
+
 def cmd_alerts(args: argparse.Namespace) -> int:
     """List alerts, sites or rejections."""
     from railfbg.alerts.schema import alert_from_dict
@@ -241,6 +299,8 @@ def cmd_alerts(args: argparse.Namespace) -> int:
     from railfbg.alerts.store import AlertStore, HistoryFilter
     from railfbg.cli import CommandError
 
+    if args.dead_letters or args.requeue:
+        return _dead_letters(args)
     flt = HistoryFilter(
         fleet=args.fleet,
         vehicle=args.vehicle,

@@ -213,7 +213,7 @@ class Publisher:
             ids = msg["ids"] if isinstance(msg, dict) else None
             if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
                 raise TypeError("ids must be a list of strings")
-            refused = _refusals(msg.get("rejected", []))
+            refused = _refusals(msg.get("rejected", []) if isinstance(msg, dict) else [])
         except (ValueError, KeyError, TypeError, RecursionError):
             self.counters.rejected_acks += 1
             return

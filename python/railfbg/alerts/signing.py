@@ -35,26 +35,39 @@ def verify(secret: bytes, key_expr: str, payload: bytes, attachment: bytes | Non
     return hmac.compare_digest(attachment, sign(secret, key_expr, payload))
 
 
-def load_keys(path: str | Path) -> dict[str, bytes]:
-    """Read a wayside key file: JSON ``{"<fleet>/<vehicle>": "<hex secret>", ...}``."""
+def load_key_ring(path: str | Path) -> dict[str, list[bytes]]:
+    """Read a wayside key file: JSON ``{"<fleet>/<vehicle>": "<hex>" | ["<hex>", ...]}``.
+
+    A list is a rotation (``railfbg keys rotate``): the first secret is the current one, the
+    others are still accepted. ValueError names the file and the entry.
+    """
     p = Path(path)
     try:
         raw = json.loads(p.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise ValueError(f"{p}: cannot read key file: {exc}") from None
     if not isinstance(raw, dict):
         raise ValueError(f"{p}: key file must be a JSON object of fleet/vehicle -> hex secret")
-    keys: dict[str, bytes] = {}
+    ring: dict[str, list[bytes]] = {}
     for name, value in raw.items():
-        if not isinstance(value, str) or name.count("/") != 1:
+        values = value if isinstance(value, list) else [value]
+        if name.count("/") != 1 or not values or not all(isinstance(v, str) for v in values):
             raise ValueError(f'{p}: entry {name!r} must be "<fleet>/<vehicle>": "<hex>"')
-        try:
-            keys[name] = bytes.fromhex(value)
-        except ValueError:
-            raise ValueError(f"{p}: secret for {name!r} is not hex") from None
-        if len(keys[name]) < 16:
-            raise ValueError(f"{p}: secret for {name!r} is shorter than 16 bytes")
-    return keys
+        ring[name] = []
+        for v in values:
+            try:
+                secret = bytes.fromhex(v)
+            except ValueError:
+                raise ValueError(f"{p}: secret for {name!r} is not hex") from None
+            if len(secret) < 16:
+                raise ValueError(f"{p}: secret for {name!r} is shorter than 16 bytes")
+            ring[name].append(secret)
+    return ring
+
+
+def load_keys(path: str | Path) -> dict[str, bytes]:
+    """The current secret of each vehicle in a wayside key file (see :func:`load_key_ring`)."""
+    return {name: ring[0] for name, ring in load_key_ring(path).items()}
 
 
 def load_secret(path: str | Path) -> bytes:

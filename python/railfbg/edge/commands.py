@@ -24,6 +24,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     r.add_argument("config", type=Path, help="edge config (.toml)")
     r.add_argument("--check", action="store_true", help="validate the config and exit")
+    r.add_argument(
+        "--insecure",
+        action="store_true",
+        help="allow [alerts] without secret_file: unsigned alerts, acks believed from anyone",
+    )
     r.set_defaults(handler=_run)
 
     rp = sub.add_parser(
@@ -41,8 +46,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     rp.add_argument("--speed", type=float, default=None, help="fixed speed, m/s")
     rp.add_argument("--can-log", type=Path, default=None, help="CAN log (.asc/.blf/.log)")
     rp.add_argument("--model", default="default", help="detector model (.npz)")
-    rp.add_argument("--left-column", type=int, default=2)
-    rp.add_argument("--right-column", type=int, default=5)
+    rp.add_argument("--left-column", type=_column, default=2)
+    rp.add_argument("--right-column", type=_column, default=5)
     rp.add_argument("--json", action="store_true", help="one JSON document instead of a table")
     rp.set_defaults(handler=_replay)
 
@@ -64,21 +69,34 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     d.set_defaults(handler=_demo)
 
 
+def _column(text: str) -> int:
+    """An engine column index >= 0 (argparse type): -1 must not silently mean the last one."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a column index") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"{n} is not a column index (0, 1, 2, ...)")
+    return n
+
+
 def _run(args: argparse.Namespace) -> int:
     from railfbg.cli import CommandError
     from railfbg.edge.config import ConfigError, EdgeConfig
     from railfbg.edge.runtime import Runtime
 
     try:
-        cfg = EdgeConfig.load(args.config)
+        cfg = EdgeConfig.load(args.config, insecure=args.insecure)
         if args.check:
             print(f"{args.config}: ok")
             return 0
         rt = Runtime(cfg)
         rt.install_signals()
-        rt.start()
+        rt.start()  # closes what it opened if it fails, so the exit below is not held up
     except (ConfigError, ValueError, OSError) as exc:
         raise CommandError(str(exc)) from None
+    except Exception as exc:  # zenoh.ZError and the like: still one line, still exit 2
+        raise CommandError(f"{type(exc).__name__}: {exc}") from None
     report = rt.run()
     return 0 if report.drained else 1
 

@@ -28,7 +28,7 @@ Example (every table but ``[interrogator]`` and ``[alerts]`` is optional)::
 
     [alerts]
     outbox = "/var/lib/railfbg/outbox.sqlite"
-    secret_file = "/etc/railfbg/vehicle.key"   # optional HMAC key
+    secret_file = "/etc/railfbg/vehicle.key"   # HMAC key (railfbg keys add); or insecure = true
     [alerts.link]                          # railfbg.alerts.LinkConfig
     mode = "client"
     connect = ["tcp/10.0.0.1:7447"]
@@ -36,7 +36,9 @@ Example (every table but ``[interrogator]`` and ``[alerts]`` is optional)::
     [health]
     interval_s = 1.0
 
-Relative paths are taken from the config file's folder.
+Relative paths are taken from the config file's folder. Secure by default: ``[alerts]`` needs
+``secret_file`` (the vehicle's HMAC secret, hex, as ``railfbg keys add`` writes it) unless it
+says ``insecure = true`` (unsigned alerts, and acks believed from anyone).
 """
 
 from __future__ import annotations
@@ -48,12 +50,29 @@ from pathlib import Path
 from typing import Any
 
 from railfbg.alerts.link import LinkConfig
+from railfbg.alerts.signing import load_secret
 from railfbg.vehicle.config import VehicleConfig, VehicleError
 
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
+
+
+# What each [alerts.link] field holds in TOML (LinkConfig's fields).
+_LINK_TYPES: dict[str, type] = {
+    "mode": str, "connect": list, "listen": list, "config_file": str, "user": str,
+    "password": str, "dictionary_file": str, "tls_root_ca": str, "tls_cert": str,
+    "tls_key": str, "multicast_scouting": bool, "gossip_scouting": bool, "retry_max_ms": int,
+    "extra": dict,
+}  # fmt: skip
+_TYPE_WORDS = {
+    str: "a string",
+    list: "a list of strings",
+    bool: "true or false",
+    int: "an integer",
+    dict: 'a table of zenoh config keys ("transport/...") to values',
+}
 
 
 class ConfigError(ValueError):
@@ -88,6 +107,7 @@ class AlertsSection:
     link: LinkConfig = field(default_factory=LinkConfig)
     secret_file: Path | None = None
     heartbeat_interval_s: float = 1.0
+    insecure: bool = False
 
 
 @dataclass(frozen=True)
@@ -105,7 +125,8 @@ class EdgeConfig:
     source_file: str = "<dict>"
 
     @classmethod
-    def load(cls, path: str | Path) -> EdgeConfig:
+    def load(cls, path: str | Path, insecure: bool = False) -> EdgeConfig:
+        """Read and check a TOML file; ``insecure`` as if ``[alerts]`` said ``insecure = true``."""
         p = Path(path)
         try:
             data = tomllib.loads(p.read_text())
@@ -113,11 +134,15 @@ class EdgeConfig:
             raise ConfigError(f"{p}: no such config file") from None
         except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
             raise ConfigError(f"{p}: not readable TOML ({exc})") from None
-        return cls.from_dict(data, where=str(p), base=p.parent)
+        return cls.from_dict(data, where=str(p), base=p.parent, insecure=insecure)
 
     @classmethod
     def from_dict(
-        cls, data: dict[str, Any], where: str = "<dict>", base: Path | None = None
+        cls,
+        data: dict[str, Any],
+        where: str = "<dict>",
+        base: Path | None = None,
+        insecure: bool = False,
     ) -> EdgeConfig:
         """Build and check a config; ``base`` resolves relative paths."""
         root = base or Path.cwd()
@@ -177,7 +202,8 @@ class EdgeConfig:
 
         rd = section("detector", DetectorSection, data.get("detector", {}), ())
         for name in ("left_column", "right_column"):
-            if name in rd and (not isinstance(rd[name], int) or rd[name] < 0):
+            v = rd.get(name)
+            if name in rd and (isinstance(v, bool) or not isinstance(v, int) or v < 0):
                 raise fail(f"detector.{name}", f"{rd[name]!r} must be a column index >= 0")
         ex = rd.get("excerpt_s", 0.5)
         if not isinstance(ex, (int, float)) or not 0 <= ex <= 1.0:
@@ -215,8 +241,25 @@ class EdgeConfig:
         if "alerts" in data:
             ra = section("alerts", AlertsSection, data["alerts"], ("outbox",))
             ra["outbox"] = path("alerts.outbox", ra["outbox"])
+            if not isinstance(ra.get("insecure", False), bool):
+                raise fail("alerts.insecure", f"{ra['insecure']!r} must be true or false")
+            if insecure:
+                ra["insecure"] = True
             if ra.get("secret_file") is not None:
                 ra["secret_file"] = path("alerts.secret_file", ra["secret_file"])
+                try:
+                    load_secret(ra["secret_file"])
+                except ValueError as exc:
+                    raise fail("alerts.secret_file", str(exc)) from None
+            elif not ra.get("insecure", False):
+                raise fail(
+                    "alerts.secret_file",
+                    "missing: give the vehicle's key file (railfbg keys add) or insecure = true "
+                    "to send unsigned alerts and believe acks from anyone",
+                )
+            hb = ra.get("heartbeat_interval_s", 1.0)
+            if isinstance(hb, bool) or not isinstance(hb, (int, float)) or not 0.05 <= hb <= 3600:
+                raise fail("alerts.heartbeat_interval_s", f"{hb!r} must be 0.05..3600 s")
             link = ra.get("link", {})
             if not isinstance(link, dict):
                 raise fail("alerts.link", "must be a table")
@@ -224,6 +267,13 @@ class EdgeConfig:
             bad = sorted(set(link) - known)
             if bad:
                 raise fail(f"alerts.link.{bad[0]}", f"unknown field (known: {sorted(known)})")
+            for name, value in link.items():
+                want = _LINK_TYPES[name]
+                ok = isinstance(value, want) and not (isinstance(value, bool) and want is not bool)
+                if ok and isinstance(value, list):
+                    ok = all(isinstance(e, str) for e in value)
+                if not ok:
+                    raise fail(f"alerts.link.{name}", f"{value!r} must be {_TYPE_WORDS[want]}")
             try:
                 ra["link"] = LinkConfig(**link)
                 ra["link"].to_zenoh()

@@ -6,8 +6,11 @@ runs the :class:`Pipeline`, and commits each block's alerts to the outbox in one
 wayside has not acknowledged and beats the heartbeat, which carries the engine's, the vehicle
 bus's and the detector's counters. A stop (SIGTERM, SIGINT, or the ``stop`` event) drains: the
 engine delivers its last partial block, the detectors close their open events, those alerts are
-committed, and the publisher gets ``drain_s`` to have them acknowledged. After a crash, the next
-start resends whatever the outbox holds. Logs are JSON lines on stderr.
+committed, and the publisher gets ``drain_s`` to have them acknowledged (at most
+``STOP_DRAIN_S`` after a signal, so that the daemon is gone within 5 s of SIGTERM whatever the
+link does: what is not acked stays in the outbox). After a crash, the next start resends whatever
+the outbox holds. A start that fails half way closes what it opened, so the process can exit.
+Logs are JSON lines on stderr.
 """
 
 from __future__ import annotations
@@ -23,6 +26,8 @@ from types import FrameType
 from typing import Any, TextIO
 
 from railfbg.alerts.publisher import Publisher, PublisherConfig
+from railfbg.alerts.schema import AlertError, validate_for_outbox
+from railfbg.alerts.signing import load_secret
 from railfbg.edge.config import EdgeConfig
 from railfbg.edge.engine import EndOfStream, Engine, EngineConfig, FeatureBlock
 from railfbg.edge.pipeline import (
@@ -34,6 +39,10 @@ from railfbg.edge.pipeline import (
     load_detector,
 )
 from railfbg.ingest.calibration import Calibration
+
+# Drain after a signal: with the engine's 0.2 s poll and the publisher's close, the process
+# exits well inside the 5 s an init system gives before SIGKILL.
+STOP_DRAIN_S = 2.0
 
 
 class JsonLog:
@@ -137,9 +146,28 @@ class Runtime:
     def start(self) -> None:
         """Open the publisher, the vehicle bus and the engine (in that order: nothing the
         engine hands over can be lost for want of a place to put it)."""
+        try:
+            self._start()
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        """Close whatever :meth:`start` opened (engine, vehicle bus, publisher); idempotent."""
+        engine, self.engine = self.engine, None
+        if engine is not None:
+            engine.stop()
+        if self.vehicle_bus is not None:
+            self.vehicle_bus.stop()
+        publisher, self.publisher = self.publisher, None
+        if publisher is not None:
+            publisher.close()
+
+    def _start(self) -> None:
         a = self.config.alerts
         if a is not None:
-            secret = a.secret_file.read_bytes().strip() if a.secret_file else None
+            # The signing module's loader: the file holds the secret as hex (railfbg keys add).
+            secret = load_secret(a.secret_file) if a.secret_file else None
             self.publisher = Publisher(
                 PublisherConfig(
                     fleet=self.config.fleet,
@@ -178,10 +206,13 @@ class Runtime:
             raise RuntimeError("the engine did not start")
         report = RunReport()
         stopping = False
+        if self.stop_event.is_set():  # a signal during start
+            drain_s = min(drain_s, STOP_DRAIN_S)
         try:
             while True:
                 if self.stop_event.is_set() and not stopping:
                     stopping = True
+                    drain_s = min(drain_s, STOP_DRAIN_S)
                     self.log("stopping")
                     engine.stop()  # the last partial block still comes
                 try:
@@ -237,7 +268,16 @@ class Runtime:
                 id=d.alert.id,
             )
         if self.publisher is not None:
-            self.publisher.publish_many([d.alert for d in found])
+            good = []
+            for d in found:
+                try:
+                    good.append(validate_for_outbox(d.alert))
+                except AlertError as exc:  # a detector bug: say so, keep detecting
+                    self.log("alert_invalid", id=d.alert.id, reason=exc.reason, detail=exc.detail)
+            try:
+                self.publisher.publish_many(good)
+            except OSError as exc:  # outbox disk full: these alerts are not durable, say so
+                self.log("outbox_error", error=str(exc), lost=[a.id for a in good])
 
     def install_signals(self) -> None:
         """SIGTERM and SIGINT set :attr:`stop_event` (a second SIGINT is left to Python)."""

@@ -165,7 +165,7 @@ def iter_log(path: str | Path) -> Iterator[can.Message]:
         raise VehicleError(f"{p}: no such CAN log file")
     try:
         reader = can.LogReader(str(p))
-    except (ValueError, OSError) as exc:
+    except Exception as exc:  # python-can's readers raise their own (BLFParseError, struct.error)
         raise VehicleError(f"{p}: cannot read as a CAN log: {exc}") from None
     n = 0
     try:
@@ -173,7 +173,9 @@ def iter_log(path: str | Path) -> Iterator[can.Message]:
             for msg in reader:
                 n += 1
                 yield msg
-    except (ValueError, OSError, IndexError, KeyError, can.CanError) as exc:
+    except Exception as exc:  # whatever a reader raises on junk, one line naming file and frame
+        if isinstance(exc, VehicleError):
+            raise
         raise VehicleError(f"{p}: unreadable after frame {n}: {exc}") from None
 
 
