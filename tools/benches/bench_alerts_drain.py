@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
+import random
 import sys
 import tempfile
 import threading
@@ -54,15 +56,16 @@ def collector(tmp: Path, port: int) -> Proc:
 
 
 def real_alerts(n: int) -> list:  # type: ignore[type-arg]
+    # Acceleration as the engine gives it: full float64 digits, ~19 characters a sample in a
+    # JSON list (so ~10 kB an alert, as the issue measured).
+    rng = random.Random(17)
     samples = tuple(
-        round(3.0 * ((i * 7919) % 1000 - 500) / 500 + 0.001 * (i % 13), 4) for i in range(512)
+        9.81 * math.sin(i / 7.0) * math.exp(-i / 300) + rng.gauss(0.0, 0.3) for i in range(512)
     )
-    base = make_alert("f1", "v1", "drain", 0)
     out = []
     for i in range(n):
         a = make_alert("f1", "v1", "drain", i)
         out.append(dataclasses.replace(a, excerpt=Excerpt(1000.0, a.excerpt.t0_ns, samples)))
-    del base
     return out
 
 
