@@ -371,6 +371,20 @@ def test_marking_needs_the_token_when_one_is_configured(db: Path, serve: Any) ->
     assert health["auth_required"] and health["auth_scheme"] == "bearer"
 
 
+def test_marking_is_disabled_without_credentials_unless_insecure(db: Path, serve: Any) -> None:
+    insert(db, [make_alert(1)])
+    _, c = serve(insecure=False)
+    got, _, body = c.request("POST", "/api/sites/a0001/label", {"status": "inspected"})
+    assert got == 403 and "marking is disabled" in json.loads(body)["error"]["message"]
+    assert c.mark("a0001", "inspected", Authorization="Bearer anything")[0] == 403
+    assert c.get("/api/sites")["sites"][0]["label"] is None  # nothing was stored
+    health = c.get("/api/health")
+    assert health["marking"] == "disabled" and health["auth_required"]
+    _, open_c = serve(insecure=True)
+    assert open_c.mark("a0001", "inspected")[0] == 201
+    assert open_c.get("/api/health")["marking"] == "open"
+
+
 def test_marking_with_basic_authentication(db: Path, serve: Any) -> None:
     insert(db, [make_alert(1)])
     _, c = serve(basic=("staff", "p4ss:word"))

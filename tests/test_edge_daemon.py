@@ -110,7 +110,7 @@ def test_collect_listens_on_loopback_by_default(tmp_path: Path) -> None:
     proc = Proc([*RUN, "collect", "--db", str(tmp_path / "w.db"), "--keys", str(key_file)], "c")
     try:
         proc.wait_line("railfbg collect:", 20, stream="err")
-        ready = [x for x in proc.err if "ready" in x][0]
+        ready = next(x for x in proc.err if "ready" in x)
         assert "tcp/127.0.0.1:7447" in ready and "signed: yes (1 vehicle keys" in ready
     finally:
         assert proc.stop(timeout_s=5) == 0

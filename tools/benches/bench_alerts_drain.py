@@ -25,7 +25,6 @@ import threading
 import time
 from pathlib import Path
 
-import zenoh
 from bench_alerts import RAILFBG, free_port, plain_baseline, zsession
 from benchrow import row
 
@@ -50,7 +49,7 @@ def rss_mib(pid: int) -> float:
 
 def collector(tmp: Path, port: int) -> Proc:
     argv = [*RAILFBG, "collect", "--db", str(tmp / "w.db"), "--insecure"]
-    proc = Proc(argv + ["--listen", f"tcp/127.0.0.1:{port}"], "collector")
+    proc = Proc([*argv, "--listen", f"tcp/127.0.0.1:{port}"], "collector")
     proc.wait_line("railfbg collect:", 30, stream="err")
     return proc
 
