@@ -60,6 +60,7 @@ source = "udp://127.0.0.1:0"
 calibration = "cal.json"
 [alerts]
 outbox = "outbox.sqlite"
+insecure = true
 [alerts.link]
 mode = "peer"
 connect = ["tcp/127.0.0.1:7447"]

@@ -147,7 +147,7 @@ def main() -> int:
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     coll = subprocess.Popen(
-        [*RAILFBG, "collect", "--db", str(tmp / "wayside.db"), "--listen", ep],
+        [*RAILFBG, "collect", "--db", str(tmp / "wayside.db"), "--listen", ep, "--insecure"],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
