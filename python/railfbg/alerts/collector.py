@@ -246,6 +246,7 @@ class Collector:
 
     def _process(self, items: list[_Item]) -> None:
         good: list[Alert] = []
+        raw: list[bytes] = []
         signed_with: list[bytes | None] = []
         rejections: list[_Rejection] = []
         nacks: dict[tuple[str, str], list[dict[str, str]]] = {}
@@ -258,12 +259,13 @@ class Collector:
             try:
                 alert, used = self._validate(key, payload, att, is_put)
                 good.append(alert)
+                raw.append(payload)
                 signed_with.append(used)
             except Exception as exc:  # the guard: whatever one payload raises stays with it
                 reason, detail = _reason(exc)
                 rejections.append((key, reason, detail, len(payload)))
                 self._nack_for(key, payload, reason, nacks)
-        fresh = self._insert(good, rejections)
+        fresh = self._insert(good, raw, rejections)
         self.stats.received += n_received
         for _, reason, _, _ in rejections:
             self._reject(reason)
@@ -280,22 +282,24 @@ class Collector:
         for (fleet, vehicle), refused in nacks.items():
             self._ack(fleet, vehicle, [], refused, None)
 
-    def _insert(self, good: list[Alert], rejections: list[_Rejection]) -> list[bool | None]:
+    def _insert(
+        self, good: list[Alert], raw: list[bytes], rejections: list[_Rejection]
+    ) -> list[bool | None]:
         """Store a batch in one commit; if something in it makes the store raise other than
         an I/O or lock error, store one by one and reject (``invalid``) what still raises.
 
         Returns per alert True (new), False (stored already) or None (refused by the store).
         """
         try:
-            return list(self.store.insert(good, rejections))
+            return list(self.store.insert(good, rejections, raw))
         except (sqlite3.OperationalError, OSError):
             raise  # disk full, locked: nothing acked, the edges resend (see _run)
         except Exception:
             pass
         out: list[bool | None] = []
-        for a in good:
+        for a, p in zip(good, raw, strict=True):
             try:
-                out.extend(self.store.insert([a]))
+                out.extend(self.store.insert([a], payloads=[p]))
             except (sqlite3.OperationalError, OSError):
                 raise
             except Exception as exc:

@@ -512,6 +512,13 @@ def _parse_int(text: str) -> int:
     return int(text)
 
 
+def _parse_float(text: str) -> float:
+    v = float(text)
+    if not math.isfinite(v):  # 1e999: JSON has no infinity, and SQLite/JSON writers refuse it
+        raise AlertError("bad_json", f"number {text[:20]}... is not finite")
+    return v
+
+
 def _parse_constant(text: str) -> float:
     raise AlertError("bad_json", f"{text} is not JSON")
 
@@ -530,7 +537,9 @@ def parse_alert(payload: bytes) -> Alert:
     except UnicodeDecodeError as exc:
         raise AlertError("bad_json", f"not UTF-8 at byte {exc.start}") from None
     try:
-        d = json.loads(text, parse_int=_parse_int, parse_constant=_parse_constant)
+        d = json.loads(
+            text, parse_int=_parse_int, parse_float=_parse_float, parse_constant=_parse_constant
+        )
     except json.JSONDecodeError as exc:
         raise AlertError("bad_json", f"{exc.msg} at line {exc.lineno} col {exc.colno}") from None
     except RecursionError:

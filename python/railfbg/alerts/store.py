@@ -22,7 +22,7 @@ import json
 import sqlite3
 import threading
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -277,17 +277,20 @@ class AlertStore:
         self,
         alerts: Iterable[Alert],
         rejections: Iterable[tuple[str, str, str, int]] = (),
+        payloads: Sequence[bytes] | None = None,
     ) -> list[bool]:
         """Store alerts and rejections (key, reason, detail, size) in one durable commit.
 
-        Returns, per alert, True if it was new and False if its id was already stored.
+        ``payloads``: the bytes each alert was parsed from (the collector has them, validated;
+        storing them saves encoding each alert again). Returns, per alert, True if it was new
+        and False if its id was already stored.
         """
         now = time.time_ns()
         fresh: list[bool] = []
         with self._lock:
             self._db.execute("BEGIN IMMEDIATE")
             try:
-                for a in alerts:
+                for n, a in enumerate(alerts):
                     cur = self._db.execute(
                         f"INSERT OR IGNORE INTO alerts ({_COLUMNS}) VALUES "
                         "(?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
@@ -306,7 +309,7 @@ class AlertStore:
                             a.model_version,
                             a.threshold_version,
                             now,
-                            a.to_json().decode(),
+                            (a.to_json() if payloads is None else payloads[n]).decode(),
                             a.stage,
                             a.revises,
                         ),
