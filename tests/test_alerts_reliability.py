@@ -227,3 +227,32 @@ def test_keys_rotation_keeps_the_old_car_delivering_until_retired(tmp_path: Path
     assert load_key_ring(keys)["f1/v1"] == [new_secret]
     # The collector signs with the secret that verified; a forged one does not verify at all.
     assert sign(old_secret, "k", b"p") != sign(new_secret, "k", b"p")
+
+
+def test_keys_command_lists_fingerprints_never_secrets_and_refuses_overwrites(
+    tmp_path: Path,
+) -> None:
+    def keys(*args: str | Path) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "railfbg.cli", "keys", *map(str, args)],
+                              capture_output=True, text=True, timeout=60)  # fmt: skip
+
+    kf, car = tmp_path / "keys.json", tmp_path / "car.key"
+    r = keys("add", "--keys", kf, "--fleet", "f1", "--vehicle", "v1", "--secret-out", car)
+    assert r.returncode == 0, r.stderr
+    secret = car.read_text().strip()
+    r = keys("add", "--keys", kf, "--fleet", "f1", "--vehicle", "v1", "--secret-out", car)
+    assert r.returncode == 2 and "has a key already" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    r = keys("add", "--keys", kf, "--fleet", "f1", "--vehicle", "bad/name", "--secret-out", car)
+    assert r.returncode == 2 and "vehicle" in r.stderr
+    r = keys("rotate", "--keys", kf, "--fleet", "f1", "--vehicle", "v1", "--secret-out", car)
+    assert r.returncode == 0 and car.read_text().strip() != secret
+    r = keys("list", "--keys", kf)
+    assert r.returncode == 0 and "f1/v1" in r.stdout and "rotating" in r.stdout
+    assert secret not in r.stdout and car.read_text().strip() not in r.stdout
+    assert keys("token", "--out", tmp_path / "t").returncode == 0
+    assert oct((tmp_path / "t").stat().st_mode & 0o777) == "0o600"
+    assert keys("token", "--out", tmp_path / "t").returncode == 2
+    (tmp_path / "broken.json").write_text('{"f1/v1": "zz"}')
+    r = keys("list", "--keys", tmp_path / "broken.json")
+    assert r.returncode == 2 and "not hex" in r.stderr
