@@ -62,6 +62,8 @@ ACK_SCHEMA = "railfbg.ack"
 HISTORY_PREFIX = "railfbg/history"
 SITES_PREFIX = "railfbg/sites"
 STATS_PREFIX = "railfbg/stats/collector"
+# How long the first ack to a car waits for its subscriber to be matched (s).
+ACK_MATCH_WAIT_S = 1.0
 
 
 @dataclass
@@ -112,6 +114,13 @@ class CollectorStats:
 _Item = tuple[str, bytes, bytes | None, bool]
 # (key, reason, detail, size) of a rejection, as the store keeps it.
 _Rejection = tuple[str, str, str, int]
+
+
+def _matched(pub: Any) -> bool:
+    """Whether a publisher has a matching subscriber (the stub types matching_status as bool;
+    it is a MatchingStatus)."""
+    status = pub.matching_status
+    return bool(getattr(status, "matching", status))
 
 
 def _reason(exc: Exception) -> tuple[str, str]:
@@ -350,6 +359,13 @@ class Collector:
                 encoding=zenoh.Encoding.APPLICATION_JSON,
             )
             self._ack_pubs[key] = pub
+            # Just after a (re)start the car's ack subscriber may not be known here yet: a put
+            # now would go nowhere and, with the car's back-off, the alert would wait its next
+            # resend (seconds to a minute) for an ack. Wait briefly for the match, once per car.
+            deadline = time.monotonic() + ACK_MATCH_WAIT_S
+            with contextlib.suppress(Exception):
+                while not _matched(pub) and time.monotonic() < deadline:
+                    time.sleep(0.01)
         msg: dict[str, Any] = {
             "schema": ACK_SCHEMA,
             "version": 2 if rejected else 1,
