@@ -64,6 +64,8 @@ SITES_PREFIX = "railfbg/sites"
 STATS_PREFIX = "railfbg/stats/collector"
 # How long the first ack to a car waits for its subscriber to be matched (s).
 ACK_MATCH_WAIT_S = 1.0
+# Ack publishers kept (one per car); beyond, acks go by session.put.
+MAX_ACK_PUBS = 10_000
 
 
 @dataclass
@@ -349,8 +351,15 @@ class Collector:
         """Ack ``ids`` and tell ``rejected``, signed with ``secret`` (None: the vehicle's
         current one, if it has one)."""
         key = ack_key(fleet, vehicle)
+        keys = self.config.keys
+        known = keys is not None and f"{fleet}/{vehicle}" in keys
         pub = self._ack_pubs.get(key)
-        if pub is None:
+        if pub is None and not known and (keys is not None or len(self._ack_pubs) >= MAX_ACK_PUBS):
+            # A vehicle without a key (only refusals go to it) or, unsigned, beyond the cap:
+            # no publisher kept and no wait, so a flood of invented names can neither grow
+            # memory nor stall the worker.
+            pub = None
+        elif pub is None:
             pub = self._session.declare_publisher(
                 key,
                 congestion_control=zenoh.CongestionControl.BLOCK,
@@ -361,8 +370,9 @@ class Collector:
             self._ack_pubs[key] = pub
             # Just after a (re)start the car's ack subscriber may not be known here yet: a put
             # now would go nowhere and, with the car's back-off, the alert would wait its next
-            # resend (seconds to a minute) for an ack. Wait briefly for the match, once per car.
-            deadline = time.monotonic() + ACK_MATCH_WAIT_S
+            # resend (seconds to a minute) for an ack. Wait briefly for the match, once per
+            # car with a key (unsigned, anyone could make the worker wait for invented cars).
+            deadline = time.monotonic() + (ACK_MATCH_WAIT_S if known else 0.0)
             with contextlib.suppress(Exception):
                 while not _matched(pub) and time.monotonic() < deadline:
                     time.sleep(0.01)
@@ -377,11 +387,12 @@ class Collector:
         payload = json.dumps(msg, separators=(",", ":")).encode()
         if secret is None:
             secret = (self.config.keys or {}).get(f"{fleet}/{vehicle}")
+        att = None if secret is None else sign(secret, key, payload)
         try:
-            if secret is None:
-                pub.put(payload)
+            if pub is None:
+                self._session.put(key, payload, attachment=att)
             else:
-                pub.put(payload, attachment=sign(secret, key, payload))
+                pub.put(payload, attachment=att)
         except Exception:  # the edge re-sends and we ack again
             self.stats.ack_errors += 1
             return

@@ -347,15 +347,16 @@ class Outbox:
                 for seq, alert_id, kind, key, payload, created in rows:
                     if self._depth >= self.capacity and not self._make_room(kind):
                         continue
-                    self._db.execute(
+                    cur = self._db.execute(
                         "INSERT OR IGNORE INTO outbox(seq, id, kind, key, payload, created_ns, "
                         "due_ns) VALUES(?, ?, ?, ?, ?, ?, 0)",
                         (seq, alert_id, kind, key, payload, created),
                     )
                     self._db.execute("DELETE FROM dead_letters WHERE seq=?", (seq,))
-                    self._depth += 1
-                    self._breaks += kind == "break"
-                    n += 1
+                    if cur.rowcount:  # else the outbox holds that id already
+                        self._depth += 1
+                        self._breaks += kind == "break"
+                        n += 1
                 self._db.execute("COMMIT")
             except BaseException:
                 self._db.execute("ROLLBACK")
