@@ -5,11 +5,12 @@ See docs/alerts.md for the wire format, keys, acknowledgement protocol and route
 
 from __future__ import annotations
 
+from railfbg.alerts.bounds import STAGES
 from railfbg.alerts.collector import Collector, CollectorConfig, CollectorStats
 from railfbg.alerts.link import LinkConfig
 from railfbg.alerts.outbox import Outbox
 from railfbg.alerts.publisher import Publisher, PublisherConfig
-from railfbg.alerts.schema import STAGES, Alert, AlertError, Excerpt, Position, parse_alert
+from railfbg.alerts.schema import Alert, AlertError, Excerpt, Position, parse_alert
 from railfbg.alerts.sites import Site, group_sites
 from railfbg.alerts.store import AlertStore, HistoryFilter, StoredAlert
 

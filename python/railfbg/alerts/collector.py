@@ -43,11 +43,9 @@ from typing import Any, cast
 
 import zenoh
 
+from railfbg.alerts.bounds import ID_PATTERN, MAX_PAYLOAD_BYTES, PERMANENT_REASONS
 from railfbg.alerts.link import LinkConfig
 from railfbg.alerts.schema import (
-    _ID,
-    MAX_PAYLOAD_BYTES,
-    PERMANENT_REASONS,
     Alert,
     AlertError,
     ack_key,
@@ -337,7 +335,7 @@ class Collector:
             alert_id = d.get("id") if isinstance(d, dict) else None
         except Exception:
             return
-        if isinstance(alert_id, str) and _ID.match(alert_id):
+        if isinstance(alert_id, str) and ID_PATTERN.match(alert_id):
             nacks.setdefault((fleet, vehicle), []).append({"id": alert_id, "reason": reason})
 
     def _ack(

@@ -40,12 +40,10 @@ from typing import Any
 
 import zenoh
 
+from railfbg.alerts.bounds import ID_PATTERN, PERMANENT_REASONS, SIDES
 from railfbg.alerts.link import LinkConfig
 from railfbg.alerts.outbox import POLICY, Outbox
 from railfbg.alerts.schema import (
-    _ID,
-    PERMANENT_REASONS,
-    SIDES,
     Alert,
     ack_key,
     alert_key,
@@ -102,7 +100,7 @@ def _refusals(raw: Any) -> list[tuple[str, str, str]]:
         if not isinstance(r, dict):
             raise TypeError("rejected entries must be objects")
         alert_id, reason = r.get("id"), r.get("reason")
-        if not isinstance(alert_id, str) or not _ID.match(alert_id):
+        if not isinstance(alert_id, str) or not ID_PATTERN.match(alert_id):
             raise TypeError("rejected id must be an alert id")
         if not isinstance(reason, str) or reason not in PERMANENT_REASONS:
             continue  # a reason this edge does not know as final: keep resending

@@ -26,62 +26,40 @@ never queue what the wayside would refuse.
 
 from __future__ import annotations
 
-import base64
-import binascii
 import json
 import math
 import re
-import sys
 import time
 import uuid
-import zlib
-from array import array
 from dataclasses import dataclass, field
 from typing import Any
 
-SCHEMA = "railfbg.alert"
-VERSION = 3
-KINDS = ("crack", "break")
-# "early": a large impact's first milliseconds look like ``kind``; a concluding alert follows.
-# "final": the full classification (``revises`` = the early alert's id, or None if none was sent).
-# "withdrawn": the early alert ``revises`` names was not a defect after all.
-STAGES = ("early", "final", "withdrawn")
-SIDES = ("left", "right")
-
-# A sample larger than this is refused before it is parsed: an excerpt of MAX_EXCERPT float64 in
-# JSON is ~25 kB, so 64 KiB leaves room for a newer version's extra fields without letting a
-# broken or hostile sender make the collector parse megabytes.
-MAX_PAYLOAD_BYTES = 64 * 1024
-MAX_EXCERPT = 1024
-MAX_TEXT = 128
-# Bounds of the numbers (SI units). Integers must fit SQLite's signed 64-bit INTEGER; a detection
-# time outside 2000..2100 is a broken clock, not a defect to file.
-INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
-MIN_DETECTED_NS = 946_684_800 * 10**9  # 2000-01-01T00:00:00Z
-MAX_DETECTED_NS = 4_102_444_800 * 10**9  # 2100-01-01T00:00:00Z
-MAX_ODOMETER_M = 1e9
-MAX_SPEED_MPS = 200.0
-MAX_FS_HZ = 1e7
-MAX_ACCEL_MPS2 = 1e6
-MAX_VERSION = 1000
-# A newer writer's extra fields are kept, within reason: how many, and how deeply nested.
-MAX_EXTRA_FIELDS = 32
-MAX_EXTRA_DEPTH = 8
-# An integer literal longer than this is refused while parsing (int64 has 19 digits): Python
-# would otherwise spend quadratic time on, or refuse with a bare ValueError, a 5000-digit number.
-_MAX_INT_DIGITS = 20
-# Rejections an edge should not retry: the same bytes will be refused again (see docs/alerts.md).
-PERMANENT_REASONS = frozenset(
-    {"bad_json", "bad_type", "bad_schema", "missing_field", "bad_field", "oversized",
-     "key_mismatch", "unknown_vehicle", "invalid"}
-)  # fmt: skip
-
-# Key-expression segments must not contain '/', wildcards or zenoh's reserved characters.
-_SEGMENT = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
-# Ids appear in key expressions (history replies), URLs and file names: a safe alphabet.
-_ID = re.compile(r"^[A-Za-z0-9_.:\-]{1,128}$")
-# Free text (model and threshold versions): printable, no control characters.
-_PRINTABLE = re.compile(r"^[^\x00-\x1f\x7f]{1,128}$")
+from railfbg.alerts.bounds import (
+    _MAX_INT_DIGITS,
+    _PRINTABLE,
+    _SEGMENT,
+    ID_PATTERN,
+    INT64_MAX,
+    INT64_MIN,
+    KINDS,
+    MAX_ACCEL_MPS2,
+    MAX_DETECTED_NS,
+    MAX_EXCERPT,
+    MAX_EXTRA_DEPTH,
+    MAX_EXTRA_FIELDS,
+    MAX_FS_HZ,
+    MAX_ODOMETER_M,
+    MAX_PAYLOAD_BYTES,
+    MAX_SPEED_MPS,
+    MAX_TEXT,
+    MAX_VERSION,
+    MIN_DETECTED_NS,
+    SCHEMA,
+    SIDES,
+    STAGES,
+    VERSION,
+)
+from railfbg.alerts.excerpt_codec import decode_samples, encode_samples
 
 
 class AlertError(ValueError):
@@ -269,36 +247,6 @@ class Alert:
         ).encode()
 
 
-def encode_samples(samples: tuple[float, ...] | list[float]) -> str:
-    """Samples as version 3 sends them: base64 of zlib-deflated little-endian float32."""
-    arr = array("f", samples)
-    if sys.byteorder == "big":  # pragma: no cover - the wire is little-endian
-        arr.byteswap()
-    return base64.b64encode(zlib.compress(arr.tobytes(), 1)).decode("ascii")
-
-
-def decode_samples(text: Any) -> tuple[float, ...]:
-    """Inverse of :func:`encode_samples`; AlertError(``bad_field``) if it is not one."""
-    if not isinstance(text, str) or len(text) > MAX_PAYLOAD_BYTES:
-        raise AlertError("bad_field", "excerpt.f32z must be a base64 string")
-    try:
-        raw = base64.b64decode(text, validate=True)
-        # max_length: a small deflate stream must not inflate to gigabytes.
-        d = zlib.decompressobj()
-        data = d.decompress(raw, MAX_EXCERPT * 4 + 1)
-    except (binascii.Error, ValueError, zlib.error) as exc:
-        raise AlertError("bad_field", f"excerpt.f32z is not base64 zlib data ({exc})") from None
-    if len(data) > MAX_EXCERPT * 4 or d.unconsumed_tail:
-        raise AlertError("bad_field", f"excerpt.f32z holds more than {MAX_EXCERPT} samples")
-    if len(data) % 4 or not d.eof:
-        raise AlertError("bad_field", "excerpt.f32z is truncated (not whole float32 samples)")
-    arr = array("f")
-    arr.frombytes(data)
-    if sys.byteorder == "big":  # pragma: no cover
-        arr.byteswap()
-    return tuple(arr.tolist())
-
-
 def _req(d: dict[str, Any], name: str, where: str = "") -> Any:
     if name not in d or d[name] is None:
         raise AlertError("missing_field", f"{where}{name} is required")
@@ -309,7 +257,7 @@ def _text(d: dict[str, Any], name: str, pattern: re.Pattern[str] = _PRINTABLE) -
     v = _req(d, name)
     if not isinstance(v, str) or not pattern.match(v):
         shown = repr(v)[:40] if isinstance(v, str) else type(v).__name__
-        what = "of A-Z a-z 0-9 _ . : -" if pattern is _ID else "printable characters"
+        what = "of A-Z a-z 0-9 _ . : -" if pattern is ID_PATTERN else "printable characters"
         raise AlertError("bad_field", f"{name} must be 1-{MAX_TEXT} {what}, got {shown}")
     try:
         v.encode("utf-8")
@@ -377,7 +325,7 @@ def _depth_ok(v: Any, limit: int) -> bool:
 
 
 def _lifecycle(
-    d: dict[str, Any], alert_id: str, id_pattern: re.Pattern[str] = _ID
+    d: dict[str, Any], alert_id: str, id_pattern: re.Pattern[str] = ID_PATTERN
 ) -> tuple[str, str | None]:
     """``stage`` and ``revises`` of a decoded alert, checked against each other and the id."""
     stage = d.get("stage", "final")  # absent = a version-1 sender = an ordinary final alert
@@ -415,7 +363,10 @@ def _excerpt(d: dict[str, Any]) -> Excerpt:
     if "f32z" in ex:
         if "samples" in ex:
             raise AlertError("bad_field", "excerpt has both samples and f32z")
-        samples: Any = decode_samples(ex["f32z"])
+        try:
+            samples: Any = decode_samples(ex["f32z"], MAX_EXCERPT)
+        except ValueError as exc:
+            raise AlertError("bad_field", f"excerpt.f32z {exc}") from None
     else:
         samples = ex.get("samples", [])
         if not isinstance(samples, list) or len(samples) > MAX_EXCERPT:
@@ -447,7 +398,7 @@ def alert_from_dict(d: Any, *, stored: bool = False) -> Alert:
     ``stored``: reading back what a store holds, where a collector before version 3 may have
     kept ids of any 1-128 printable characters; those are accepted then, never on the wire.
     """
-    id_pattern = _PRINTABLE if stored else _ID
+    id_pattern = _PRINTABLE if stored else ID_PATTERN
     if not isinstance(d, dict):
         raise AlertError("bad_type", f"alert must be a JSON object, got {type(d).__name__}")
     if d.get("schema") != SCHEMA:

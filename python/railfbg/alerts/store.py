@@ -27,7 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from railfbg.alerts.schema import KINDS, STAGES, Alert, alert_from_dict
+from railfbg.alerts.bounds import KINDS, STAGES
+from railfbg.alerts.schema import Alert, alert_from_dict
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS alerts (

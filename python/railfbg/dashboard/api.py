@@ -17,7 +17,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from railfbg.alerts.schema import KINDS, STAGES
+from railfbg.alerts.bounds import KINDS, STAGES
 from railfbg.dashboard.labels import STATUSES, validate_label
 from railfbg.dashboard.view import AlertRow, FleetView, SiteView, Snapshot
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from railfbg import __version__
-from railfbg.alerts.schema import KINDS, SIDES, STAGES
+from railfbg.alerts.bounds import KINDS, SIDES, STAGES
 from railfbg.dashboard.api import DEFAULT_LIMIT, LABEL_FILTERS, MAX_BODY_BYTES, MAX_LIMIT
 from railfbg.dashboard.labels import MAX_BY, MAX_NOTE, STATUSES
 
