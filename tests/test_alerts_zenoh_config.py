@@ -96,6 +96,7 @@ def test_cars_and_a_collector_as_clients_from_their_config_files(tmp_path: Path)
             str(db),
             "--zenoh-config",
             str(wayside),
+            "--insecure",
         ],
         "collector",
     )

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import base64
 import csv
+import dataclasses
 import http.client
 import io
 import json
@@ -125,6 +126,8 @@ def serve(db: Path) -> Iterator[Any]:
     servers: list[DashboardServer] = []
 
     def start(**kw: Any) -> tuple[DashboardServer, Client]:
+        # Marking without credentials needs insecure=True; the tests of credentials give them.
+        kw.setdefault("insecure", "token" not in kw and "basic" not in kw)
         srv = DashboardServer(DashboardConfig(db, port=0, poll_s=0.05, **kw)).start()
         servers.append(srv)
         return srv, Client(srv)
@@ -241,8 +244,10 @@ def test_unknown_ids_and_paths_are_404_and_wrong_methods_405(db: Path, serve: An
 
 
 def test_alert_detail_has_metadata_and_the_four_aligned_scales(db: Path, serve: Any) -> None:
+    # An id no version-3 sender may use, as a store from an older collector can hold: the
+    # dashboard still quotes and shows it.
     odd = "a/b c?d#e%<b>"
-    a = make_alert(3, kind="break", samples=True, alert_id=odd)
+    a = dataclasses.replace(make_alert(3, kind="break", samples=True), id=odd)
     insert(db, [a, make_alert(4, vehicle="car-0002")])
     _, c = serve()
     doc = c.get("/api/alerts/" + quote(odd, safe=""))
@@ -364,6 +369,20 @@ def test_marking_needs_the_token_when_one_is_configured(db: Path, serve: Any) ->
     assert c.get("/api/sites")["sites"][0]["label"]["status"] == "inspected"
     health = c.get("/api/health")
     assert health["auth_required"] and health["auth_scheme"] == "bearer"
+
+
+def test_marking_is_disabled_without_credentials_unless_insecure(db: Path, serve: Any) -> None:
+    insert(db, [make_alert(1)])
+    _, c = serve(insecure=False)
+    got, _, body = c.request("POST", "/api/sites/a0001/label", {"status": "inspected"})
+    assert got == 403 and "marking is disabled" in json.loads(body)["error"]["message"]
+    assert c.mark("a0001", "inspected", Authorization="Bearer anything")[0] == 403
+    assert c.get("/api/sites")["sites"][0]["label"] is None  # nothing was stored
+    health = c.get("/api/health")
+    assert health["marking"] == "disabled" and health["auth_required"]
+    _, open_c = serve(insecure=True)
+    assert open_c.mark("a0001", "inspected")[0] == 201
+    assert open_c.get("/api/health")["marking"] == "open"
 
 
 def test_marking_with_basic_authentication(db: Path, serve: Any) -> None:

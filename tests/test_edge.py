@@ -65,6 +65,7 @@ source = "udp://127.0.0.1:0"
 calibration = "cal.json"
 [alerts]
 outbox = "outbox.sqlite"
+insecure = true
 [alerts.link]
 mode = "peer"
 connect = ["tcp/127.0.0.1:7447"]
@@ -266,16 +267,16 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def eager_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The shipped networks with the early look deciding by raw argmax: the early-alert
-    lifecycle through the whole chain is under test here, not the shipped operating point
-    (which calls only about half the breaks early: docs/detection/report.md)."""
+    """The shipped networks deciding by raw argmax, the early look and the final one: the
+    early-alert lifecycle through the whole chain is under test here, not the shipped operating
+    points (which call about half the breaks: docs/detection/report.md)."""
     import dataclasses
 
     from railfbg.detect.classes import Decision
 
     det = Detector.load()
     path = tmp_path_factory.mktemp("model") / "eager.npz"
-    dataclasses.replace(det, early_decision=Decision()).save(path)
+    dataclasses.replace(det, decision=Decision(), early_decision=Decision()).save(path)
     return path
 
 
@@ -335,9 +336,11 @@ def test_capture_to_wayside_collector(
         collector.close()
 
 
-def test_replay_reports_what_and_where(break_capture: tuple[Path, Path]) -> None:
+def test_replay_reports_what_and_where(break_capture: tuple[Path, Path], eager_model: Path) -> None:
     cap, cal = break_capture
-    r = _cli("replay", cap, "--calibration", cal, "--speed", "10", "--json")
+    r = _cli(
+        "replay", cap, "--calibration", cal, "--speed-mps", "10", "--json", "--model", eager_model
+    )
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["signal_s"] == pytest.approx(1.2, abs=0.01)

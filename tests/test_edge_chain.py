@@ -8,12 +8,14 @@ photodiode counts in a .rfbg), replayed through the Rust engine's threads; the o
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+from railfbg.detect.classes import Decision
 from railfbg.detect.detector import Detector
 from railfbg.detect.events import Event
 from railfbg.dsp import Chain, WaveletCascade
@@ -106,7 +108,10 @@ def test_the_car_path_gives_the_offline_detectors_events_bit_for_bit(
     capture: tuple[Path, Path], block_samples: int
 ) -> None:
     cap, cal = capture
-    det, _ = load_detector("default")
+    shipped, _ = load_detector("default")
+    # The shipped networks deciding by raw argmax: the comparison needs events, whatever the
+    # shipped operating point calls on this one capture.
+    det = dataclasses.replace(shipped, decision=Decision(), early_decision=Decision())
     assert det.features.input_scale != 1.0  # the scale is on the path under test
     blocks, car, odo = _engine_run(det, cap, cal, block_samples)
     acc = np.concatenate([b.acceleration for b in blocks])

@@ -35,6 +35,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "wayside: receive, store and acknowledge alerts; serve history",
     ),
     "alerts": ("railfbg.alerts.commands", "list stored alerts or sites (table or JSON lines)"),
+    "keys": (
+        "railfbg.alerts.keys",
+        "make and rotate per-vehicle HMAC secrets and the collector's key file",
+    ),
     "simulate": (
         "railfbg.sim.commands",
         "simulate one wheel pass from a scenario (TOML/JSON) file",

@@ -12,6 +12,8 @@ import time
 from dataclasses import asdict
 from typing import Any
 
+DEFAULT_COLLECT_LISTEN = "tcp/127.0.0.1:7447"
+
 
 def add_link_args(p: argparse.ArgumentParser, default_mode: str = "peer") -> None:
     """zenoh session options shared by the commands (passed through to zenoh's config). With
@@ -78,13 +80,23 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         description=(
             "Subscribe to railfbg/alert/**, validate, store in SQLite keyed by alert id, "
             "acknowledge on railfbg/ack/<fleet>/<vehicle>, and answer railfbg/history/** and "
-            "railfbg/sites/** queries. Runs until SIGINT/SIGTERM; prints its counters as one "
-            "JSON line on exit."
+            "railfbg/sites/** queries. Secure by default: listens on tcp/127.0.0.1:7447 unless "
+            "--listen/--connect say otherwise, and needs --keys (HMAC per vehicle) unless "
+            "--insecure. Runs until SIGINT/SIGTERM; prints its counters as one JSON line on exit."
         ),
     )
     p.add_argument("--db", default="railfbg-alerts.db", help="SQLite file (default: %(default)s)")
     p.add_argument("--name", default="wayside", help="collector name in stats and acks")
-    p.add_argument("--keys", metavar="FILE", help='JSON {"fleet/vehicle": "hex secret"}: HMAC')
+    p.add_argument(
+        "--keys",
+        metavar="FILE",
+        help='vehicle keys, JSON {"fleet/vehicle": "hex secret"} (make one: railfbg keys add)',
+    )
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="accept unsigned alerts (no --keys) and, with --http, marking without credentials",
+    )
     p.add_argument("--site-radius-m", type=float, default=5.0)
     p.add_argument(
         "--stats-interval", type=float, default=0.0, help="print counters every S seconds"
@@ -106,6 +118,17 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--db", help="SQLite file written by railfbg collect")
     p.add_argument("--sites", action="store_true", help="group into sites (fleet view)")
     p.add_argument("--rejected", action="store_true", help="list the latest rejections")
+    p.add_argument(
+        "--dead-letters",
+        action="store_true",
+        help="list the alerts an edge's outbox (--outbox) holds as refused for good",
+    )
+    p.add_argument(
+        "--requeue",
+        action="store_true",
+        help="with --dead-letters: put them back in the outbox (sent when the edge runs)",
+    )
+    p.add_argument("--outbox", metavar="FILE", help="an edge's outbox file (railfbg run)")
     p.add_argument("--json", action="store_true", help="JSON lines instead of a table")
     p.add_argument("--fleet")
     p.add_argument("--vehicle")
@@ -126,21 +149,31 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def cmd_collect(args: argparse.Namespace) -> int:
     """Run the collector until interrupted."""
     from railfbg.alerts.collector import Collector, CollectorConfig
-    from railfbg.alerts.signing import load_keys
-    from railfbg.errors import CommandError
+    from railfbg.alerts.signing import load_key_ring
+    from railfbg.errors import CommandError, UsageError
 
     try:
-        keys = load_keys(args.keys) if args.keys else None
+        ring = load_key_ring(args.keys) if args.keys else None
+        keys = None if ring is None else {name: r[0] for name, r in ring.items()}
+        old_keys = {} if ring is None else {name: r[1:] for name, r in ring.items() if r[1:]}
         link = link_from_args(args)
         if not (link.listen or link.connect or link.config_file):
-            link.listen = ["tcp/[::]:7447"]
+            # Loopback unless told: a wayside reachable from elsewhere is a deliberate choice.
+            link.listen = [DEFAULT_COLLECT_LISTEN]
         link.to_zenoh()  # surface config errors as CommandError, before anything starts
     except ValueError as exc:
         raise CommandError(str(exc)) from None
+    if keys is None and not args.insecure:
+        raise UsageError(
+            "no vehicle keys: give --keys FILE (make one with `railfbg keys add`) or "
+            "--insecure to accept unsigned alerts from anyone who reaches the port"
+        )
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    cfg = CollectorConfig(args.db, link, args.name, keys, site_radius_m=args.site_radius_m)
+    cfg = CollectorConfig(
+        args.db, link, args.name, keys, old_keys=old_keys, site_radius_m=args.site_radius_m
+    )
     try:
         collector = Collector(cfg)
     except (OSError, ValueError) as exc:
@@ -155,9 +188,15 @@ def cmd_collect(args: argparse.Namespace) -> int:
         except CommandError:
             collector.close()
             raise
+    signed = (
+        f"signed: yes ({len(keys)} vehicle keys"
+        + (f", {len(old_keys)} rotating" if old_keys else "")
+        + ", unsigned alerts refused)"
+        if keys
+        else "signed: NO (--insecure: unsigned alerts accepted from anyone)"
+    )
     print(
-        f"railfbg collect: {args.name} ready, db {args.db}, {link.describe()}, "
-        f"signed {'yes' if keys else 'no'}",
+        f"railfbg collect: {args.name} ready, db {args.db}, {link.describe()}, {signed}",
         file=sys.stderr,
         flush=True,
     )
@@ -232,6 +271,47 @@ def _remote(args: argparse.Namespace, prefix: str) -> list[dict[str, Any]]:
     return out
 
 
+def _dead_letters(args: argparse.Namespace) -> int:
+    """``railfbg alerts --dead-letters --outbox FILE [--requeue]``."""
+    from pathlib import Path
+
+    from railfbg.alerts.outbox import Outbox
+    from railfbg.errors import CommandError
+
+    if not args.outbox:
+        raise CommandError("--dead-letters needs --outbox FILE (the edge's outbox)")
+    if not args.dead_letters:
+        raise CommandError("--requeue goes with --dead-letters")
+    path = Path(args.outbox)
+    if not path.is_file():
+        raise CommandError(f"{path}: no such outbox file")
+    try:
+        ob = Outbox(path)
+    except OSError as exc:
+        raise CommandError(str(exc)) from None
+    try:
+        dead = ob.dead_letters(args.limit)
+        if args.requeue:
+            n = ob.requeue([d.id for d in dead])
+            print(f"{path}: {n} dead letter(s) put back in the outbox")
+            return 0
+    finally:
+        ob.close()
+    if args.json:
+        for d in dead:
+            row = {k: v for k, v in asdict(d).items() if k != "payload"}
+            print(json.dumps(row))
+        return 0
+    _table(
+        [
+            [_fmt_ns(d.dead_ns), d.reason, d.kind, d.key, str(d.attempts), d.id, d.detail]
+            for d in dead
+        ],
+        ["refused", "reason", "kind", "key", "sends", "id", "detail"],
+    )
+    return 0
+
+
 def cmd_alerts(args: argparse.Namespace) -> int:
     """List alerts, sites or rejections."""
     from railfbg.alerts.schema import alert_from_dict
@@ -239,6 +319,8 @@ def cmd_alerts(args: argparse.Namespace) -> int:
     from railfbg.alerts.store import AlertStore, HistoryFilter
     from railfbg.errors import CommandError, UsageError
 
+    if args.dead_letters or args.requeue:
+        return _dead_letters(args)
     flt = HistoryFilter(
         fleet=args.fleet,
         vehicle=args.vehicle,

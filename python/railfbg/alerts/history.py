@@ -18,7 +18,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from railfbg.alerts.schema import KINDS, STAGES, Alert
+from railfbg.alerts.bounds import KINDS, STAGES
+from railfbg.alerts.schema import Alert
 
 
 @dataclass(frozen=True)

@@ -110,15 +110,12 @@ def _alerts(cfg: EdgeConfig, rep: CheckReport) -> None:
     elif not os.access(folder, os.W_OK):
         rep.problems.append(f"{where}: alerts.outbox: folder {folder} is not writable")
     if a.secret_file is not None:
-        try:
-            secret = a.secret_file.read_bytes().strip()
-        except OSError as exc:
-            rep.problems.append(
-                f"{where}: alerts.secret_file: {a.secret_file}: {exc.strerror or exc}"
-            )
-        else:
-            if not secret:
-                rep.problems.append(f"{where}: alerts.secret_file: {a.secret_file} is empty")
+        from railfbg.alerts.signing import load_secret
+
+        try:  # the same reader as the runtime's (the hex text is not the key)
+            load_secret(a.secret_file)
+        except ValueError as exc:
+            rep.problems.append(f"{where}: alerts.secret_file: {exc}")
     try:
         a.link.to_zenoh()
     except (OSError, ValueError) as exc:

@@ -33,6 +33,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="load and validate everything run would use (calibration, model, source, "
         "secret, DBC and messages, zenoh config), name each problem, and exit",
     )
+    r.add_argument(
+        "--insecure",
+        action="store_true",
+        help="allow [alerts] without secret_file: unsigned alerts, acks believed from anyone",
+    )
     r.set_defaults(handler=_run)
 
     rp = sub.add_parser(
@@ -57,10 +62,21 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     add_vehicle_args(rp, log=True)
     rp.add_argument("--model", default="default", help="detector model (.npz)")
-    rp.add_argument("--left-column", type=int, default=2)
-    rp.add_argument("--right-column", type=int, default=5)
+    rp.add_argument("--left-column", type=_column, default=2)
+    rp.add_argument("--right-column", type=_column, default=5)
     rp.add_argument("--json", action="store_true", help="one JSON document instead of a table")
     rp.set_defaults(handler=_replay)
+
+
+def _column(text: str) -> int:
+    """An engine column index >= 0 (argparse type): -1 must not silently mean the last one."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a column index") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"{n} is not a column index (0, 1, 2, ...)")
+    return n
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -68,7 +84,7 @@ def _run(args: argparse.Namespace) -> int:
     from railfbg.errors import CommandError
 
     try:
-        cfg = EdgeConfig.load(args.config)
+        cfg = EdgeConfig.load(args.config, insecure=args.insecure)
     except (ConfigError, ValueError, OSError) as exc:
         raise CommandError(str(exc)) from None
     if args.dbc is not None:
@@ -96,9 +112,11 @@ def _run(args: argparse.Namespace) -> int:
     try:
         rt = Runtime(cfg)
         rt.install_signals()
-        rt.start()
+        rt.start()  # closes what it opened if it fails, so the exit below is not held up
     except (ConfigError, ValueError, OSError) as exc:
         raise CommandError(str(exc)) from None
+    except Exception as exc:  # zenoh.ZError and the like: still one line, exit 1
+        raise CommandError(f"{type(exc).__name__}: {exc}") from None
     report = rt.run()
     return 0 if report.drained else 1
 
