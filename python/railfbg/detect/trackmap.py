@@ -1,0 +1,420 @@
+"""Track memory: the sites along a line, learned run by run, so that only what is new alarms.
+
+A :class:`TrackMap` holds :class:`Site` s: places along the line (chainage in m, the rail) where
+the axle box is shaken, with the signature of what shook it: per wavelet scale the mean and
+spread of log10 of the candidate's peak detail (g), over the runs that saw it. Sites come from
+an asset register (``source="asset"``: joints, frogs, switches the railway knows of), from
+candidates seen on earlier runs (``"learned"``, kind ``"feature"``), or from alarms (``"defect"``,
+kind ``"crack"`` or ``"break"``).
+
+The rules (docs/detection.md, "Track memory"):
+
+- a detector run with a map (``Detector.detect(..., track_map=tm)``) first aligns its odometry
+  on the landmarks it passes (railfbg.detect.align), then marks an event ``known`` where it
+  matches a benign site held before the run with a like signature, then adds every candidate
+  it saw to the map (:meth:`TrackMap.observe`);
+- nothing dangerous is learned away: an event that is not known makes its site a defect site,
+  which is never known and never evicted until :meth:`TrackMap.mark_repaired`;
+- a known site whose peak grows by more than a factor 2 beyond its spread is a *change*: the
+  event is reported (``known`` False, ``change`` True) and the site becomes a defect site;
+- ``confidence`` says how sure the map is of a site: runs that saw it over runs that passed it,
+  shrunk towards 0 for few runs.
+
+Files are JSON (format ``railfbg.trackmap``, version 1), written atomically.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import tempfile
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+FORMAT = "railfbg.trackmap"
+VERSION = 1
+SOURCES = ("asset", "learned", "defect")
+RAILS = ("left", "right", "")
+DEFECT_KINDS = ("crack", "break")
+MAX_SITES = 5000
+"""Default bound on the sites of a map (a 400 km line with a joint every 100 m)."""
+TOLERANCE_M = 1.5
+"""Default matching radius (m) after alignment: an event's position error is well under a
+metre once the odometry is aligned, and a wider radius would let a defect beside a feature
+hide in the feature's site."""
+SPREAD_PRIOR = 0.2
+"""Prior spread (decades of log10 peak g) of a site's signature, worth one observation: a site
+seen once or twice at similar speeds would otherwise have a spread near zero."""
+LIKE_SIGMAS = 3.0
+"""A candidate's signature is like its site's when every scale's log10 peak lies within this
+many spreads of the site's mean."""
+CHANGE_FACTOR = 2.0
+"""A known site's peak that grows by more than this factor beyond its like band is a change."""
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class TrackMapError(ValueError):
+    """A track map or asset file that cannot be read: one line naming the file (and line)."""
+
+
+@dataclass
+class Site:
+    """One place along the line. ``chainage_m`` (m, the map's frame: the asset register's, else
+    the first run's odometer), ``rail`` ("left", "right" or "" when unknown), ``kind`` (the
+    asset kind, "feature" when learned, "crack"/"break" for a defect site), ``source`` (one of
+    :data:`SOURCES`). Signature: ``n`` candidates seen, per scale ``mean`` and ``m2`` (sum of
+    squared deviations) of log10 peak |detail| (g). ``runs_seen`` / ``runs_passed``: runs that
+    had a candidate here / runs whose span covered it; ``first_run``/``last_run`` (the map's
+    run counter) and ``first_time``/``last_time`` (unix s) of the sightings (-1 / NaN: never
+    seen). ``was``: for a defect site, the kind it had before (restored on repair), else ""."""
+
+    chainage_m: float
+    rail: str = ""
+    kind: str = "feature"
+    source: str = "learned"
+    n: int = 0
+    mean: list[float] = field(default_factory=list)
+    m2: list[float] = field(default_factory=list)
+    runs_seen: int = 0
+    runs_passed: int = 0
+    first_run: int = -1
+    last_run: int = -1
+    first_time: float = float("nan")
+    last_time: float = float("nan")
+    was: str = ""
+    marked_known: bool = False
+    """Marked a known feature (or a false alarm) by a person: known whatever its record."""
+
+    @property
+    def is_defect(self) -> bool:
+        return self.source == "defect"
+
+    @property
+    def confidence(self) -> float:
+        """How sure the map is that something benign is here, 0..1: runs seen over runs passed
+        plus one (a site seen on 1 of 1 run is 0.5, on 4 of 4 runs 0.8); an asset counts as
+        one sighting. 0 for a defect site (it is never trusted as benign)."""
+        if self.is_defect:
+            return 0.0
+        if self.marked_known:
+            return 1.0
+        prior = 1 if self.source == "asset" else 0
+        return (self.runs_seen + prior) / (self.runs_passed + prior + 1)
+
+    def spread(self) -> FloatArray:
+        """Per scale spread (decades) of the signature, with :data:`SPREAD_PRIOR` as one
+        pseudo-observation."""
+        m2 = np.asarray(self.m2, dtype=np.float64)
+        return np.sqrt((m2 + SPREAD_PRIOR**2) / (self.n + 1))
+
+    def add(self, peaks: FloatArray) -> None:
+        """Add one candidate's log10 peaks (Welford's update)."""
+        if self.n == 0 or len(self.mean) != peaks.size:
+            self.n, self.mean, self.m2 = 0, [0.0] * peaks.size, [0.0] * peaks.size
+        self.n += 1
+        mean = np.asarray(self.mean)
+        delta = peaks - mean
+        mean = mean + delta / self.n
+        self.m2 = (np.asarray(self.m2) + delta * (peaks - mean)).tolist()
+        self.mean = mean.tolist()
+
+    def compare(self, peaks: FloatArray) -> str:
+        """"like", "change" (some scale above the like band by more than
+        :data:`CHANGE_FACTOR`) or "unlike" for a candidate's log10 peaks against this site.
+        A site with no signature yet (an asset never passed) is like anything."""
+        if self.n == 0 or len(self.mean) != peaks.size:
+            return "like"
+        mean = np.asarray(self.mean)
+        band = LIKE_SIGMAS * self.spread()
+        over = peaks - (mean + band)
+        if np.any(over > math.log10(CHANGE_FACTOR)):
+            return "change"
+        return "like" if bool(np.all(np.abs(peaks - mean) <= band)) else "unlike"
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        for k in ("first_time", "last_time"):
+            if not math.isfinite(d[k]):
+                d[k] = None
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Site:
+        d = dict(d)
+        for k in ("first_time", "last_time"):
+            if d.get(k) is None:
+                d[k] = float("nan")
+        site = cls(**d)
+        if site.source not in SOURCES or site.rail not in RAILS:
+            raise ValueError(f"source {site.source!r} or rail {site.rail!r} unknown")
+        if not math.isfinite(site.chainage_m) or len(site.mean) != len(site.m2):
+            raise ValueError("bad chainage or signature")
+        return site
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One closed candidate of a run: position (m, corrected), rail, its log10 peaks per scale
+    and what the detector decided ("none", "crack", "break")."""
+
+    position_m: float
+    peaks: FloatArray
+    kind: str
+    rail: str = ""
+
+
+class TrackMap:
+    """The sites along a line (see the module doc). ``TrackMap()`` is empty and learns the line
+    as runs go by; ``max_sites`` bounds it (least seen, oldest benign sites go first; defect
+    sites are never evicted); ``tolerance_m`` is the matching radius (m)."""
+
+    def __init__(
+        self,
+        sites: Iterable[Site] = (),
+        *,
+        runs: int = 0,
+        max_sites: int = MAX_SITES,
+        tolerance_m: float = TOLERANCE_M,
+    ) -> None:
+        if max_sites < 1 or not tolerance_m > 0:
+            raise ValueError("TrackMap needs max_sites >= 1 and tolerance_m > 0")
+        self.sites: list[Site] = sorted(sites, key=lambda s: s.chainage_m)
+        self.runs = int(runs)
+        """Runs recorded so far (the run counter of ``Site.first_run``/``last_run``)."""
+        self.max_sites = int(max_sites)
+        self.tolerance_m = float(tolerance_m)
+
+    def __len__(self) -> int:
+        return len(self.sites)
+
+    # -- files ---------------------------------------------------------------------------
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": FORMAT,
+            "version": VERSION,
+            "runs": self.runs,
+            "max_sites": self.max_sites,
+            "tolerance_m": self.tolerance_m,
+            "sites": [s.to_dict() for s in self.sites],
+        }
+
+    def save(self, path: str | Path) -> None:
+        """Write the map as JSON, atomically (a temporary file beside it, then a rename: a
+        crash leaves the old map or the new one, never half of one)."""
+        p = Path(path)
+        text = json.dumps(self.to_dict(), indent=1)
+        fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent or ".")
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, p)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+    @classmethod
+    def load(cls, path: str | Path) -> TrackMap:
+        """Read a map written by :meth:`save`; anything else is a :class:`TrackMapError`."""
+        p = Path(path)
+        try:
+            data = json.loads(p.read_text())
+        except OSError as exc:
+            raise TrackMapError(f"{p}: cannot read ({exc.strerror or exc})") from None
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise TrackMapError(f"{p}: not a track map (not JSON: {exc})") from None
+        if not isinstance(data, dict) or data.get("format") != FORMAT:
+            raise TrackMapError(f"{p}: not a track map (format is not {FORMAT!r})")
+        if data.get("version") != VERSION:
+            raise TrackMapError(f"{p}: track map version {data.get('version')!r} unsupported")
+        try:
+            sites = [Site.from_dict(d) for d in data["sites"]]
+            return cls(
+                sites,
+                runs=int(data["runs"]),
+                max_sites=int(data["max_sites"]),
+                tolerance_m=float(data["tolerance_m"]),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise TrackMapError(f"{p}: bad track map contents ({exc})") from None
+
+    @classmethod
+    def from_assets(cls, path: str | Path, **kwargs: Any) -> TrackMap:
+        """A map from an asset register: CSV with a header ``chainage_m,kind[,rail]`` (kind
+        any name, e.g. bolted_joint, frog, switch; rail left/right or empty). A bad row is a
+        :class:`TrackMapError` naming the file and line."""
+        p = Path(path)
+        try:
+            text = p.read_text()
+        except OSError as exc:
+            raise TrackMapError(f"{p}: cannot read ({exc.strerror or exc})") from None
+        except UnicodeDecodeError:
+            raise TrackMapError(f"{p}: not a text (CSV) file") from None
+        rows = csv.reader(text.splitlines())
+        header = [h.strip() for h in next(rows, [])]
+        if header[:2] != ["chainage_m", "kind"] or header[2:] not in ([], ["rail"]):
+            raise TrackMapError(
+                f"{p}:1: the header must be chainage_m,kind[,rail], not {','.join(header)!r}"
+            )
+        sites = []
+        for line, row in enumerate(rows, start=2):
+            if not any(c.strip() for c in row):
+                continue
+            where = f"{p}:{line}"
+            if len(row) not in (2, len(header)):
+                raise TrackMapError(f"{where}: {len(row)} fields, expected {len(header)}")
+            try:
+                chainage = float(row[0])
+            except ValueError:
+                raise TrackMapError(f"{where}: chainage_m {row[0]!r} is not a number") from None
+            if not math.isfinite(chainage):
+                raise TrackMapError(f"{where}: chainage_m {row[0]!r} is not finite")
+            kind = row[1].strip()
+            if not kind or kind in DEFECT_KINDS:
+                raise TrackMapError(f"{where}: kind {kind!r} is not an asset kind")
+            rail = row[2].strip() if len(row) > 2 else ""
+            if rail not in RAILS:
+                raise TrackMapError(f"{where}: rail {rail!r} must be left, right or empty")
+            sites.append(Site(chainage, rail, kind, "asset"))
+        return cls(sites, **kwargs)
+
+    # -- queries and marks -----------------------------------------------------------------
+
+    def near(self, position_m: float, rail: str = "", tolerance_m: float | None = None) -> Site | None:
+        """The nearest site on ``rail`` (either side unknown matches any) within the tolerance
+        of ``position_m``, or None. A defect site wins over a benign one in reach: what is near
+        a defect is judged by the defect."""
+        tol = self.tolerance_m if tolerance_m is None else tolerance_m
+        best: Site | None = None
+        for s in self.sites:
+            d = abs(s.chainage_m - position_m)
+            if d > tol or (rail and s.rail and s.rail != rail):
+                continue
+            if (
+                best is None
+                or (s.is_defect and not best.is_defect)
+                or (s.is_defect == best.is_defect and d < abs(best.chainage_m - position_m))
+            ):
+                best = s
+        return best
+
+    def landmarks(self, rail: str = "") -> FloatArray:
+        """Chainages (m) of the sites a run can align on: assets, and learned sites seen on at
+        least half the runs that passed them (twice at least). Sorted."""
+        out = [
+            s.chainage_m
+            for s in self.sites
+            if not (rail and s.rail and s.rail != rail)
+            and (s.source == "asset" or (s.runs_seen >= 2 and s.confidence >= 0.5))
+        ]
+        return np.array(sorted(out), dtype=np.float64)
+
+    def mark_known(self, position_m: float, rail: str = "", kind: str = "feature") -> Site:
+        """A person says what is at ``position_m`` is benign (a false alarm, a known feature):
+        the site there (a new one if none) becomes a known benign site; a defect site's
+        signature is kept, as what the feature looks like."""
+        s = self.near(position_m, rail)
+        if s is None:
+            s = Site(float(position_m), rail, kind, "learned")
+            self._insert(s)
+        if s.is_defect:
+            s.kind, s.source, s.was = s.was or kind, "learned", ""
+        s.marked_known = True
+        return s
+
+    def mark_repaired(self, position_m: float, rail: str = "") -> Site | None:
+        """A defect at ``position_m`` was repaired: its site is cleared (removed, or back to
+        the feature it was, with a fresh signature: the repaired joint looks new). Returns the
+        site cleared, None if no defect site is there."""
+        s = self.near(position_m, rail)
+        if s is None or not s.is_defect:
+            return None
+        if s.was:
+            s.kind, s.source, s.was = s.was, "asset" if s.was != "feature" else "learned", ""
+            s.n, s.mean, s.m2, s.runs_seen, s.runs_passed = 0, [], [], 0, 0
+        else:
+            self.sites.remove(s)
+        return s
+
+    def defects(self) -> list[Site]:
+        return [s for s in self.sites if s.is_defect]
+
+    # -- learning --------------------------------------------------------------------------
+
+    def observe(
+        self,
+        observations: Sequence[Observation],
+        span_m: tuple[float, float] | None,
+        alarms: Sequence[tuple[float, str, str]] = (),
+        now: float | None = None,
+    ) -> None:
+        """Record one run: every candidate it saw (``observations``, corrected positions), the
+        span it covered (m, for ``runs_passed``) and its ``alarms`` (position m, kind, rail:
+        the events not known), whose sites become defect sites. Then bound the map."""
+        self.runs += 1
+        run = self.runs
+        t = float(now) if now is not None else float("nan")
+        if span_m is not None:
+            lo, hi = min(span_m), max(span_m)
+            for s in self.sites:
+                if lo - self.tolerance_m <= s.chainage_m <= hi + self.tolerance_m:
+                    s.runs_passed += 1
+        seen: set[int] = set()
+        for o in observations:
+            s = self.near(o.position_m, o.rail)
+            if s is None:
+                s = Site(float(o.position_m), o.rail, "feature", "learned")
+                s.runs_passed = 1
+                self._insert(s)
+            elif s.source == "learned" and not s.is_defect and s.n:
+                # A learned site's place is the mean of its sightings (the map's frame).
+                s.chainage_m += (o.position_m - s.chainage_m) / (s.n + 1)
+            s.add(np.asarray(o.peaks, dtype=np.float64))
+            if id(s) not in seen:
+                seen.add(id(s))
+                s.runs_seen += 1
+                if s.first_run < 0:
+                    s.first_run, s.first_time = run, t
+                s.last_run, s.last_time = run, t
+        for pos, kind, rail in alarms:
+            s = self.near(pos, rail)
+            if s is None:
+                s = Site(float(pos), rail, kind, "defect", first_run=run, last_run=run)
+                self._insert(s)
+            elif not s.is_defect:
+                s.was, s.kind, s.source, s.marked_known = s.kind, kind, "defect", False
+            elif kind == "break":
+                s.kind = "break"  # a crack that became a break stays a break
+        self.sites.sort(key=lambda s: s.chainage_m)
+        self._bound()
+
+    def _insert(self, s: Site) -> None:
+        self.sites.append(s)
+        self.sites.sort(key=lambda x: x.chainage_m)
+
+    def _bound(self) -> None:
+        extra = len(self.sites) - self.max_sites
+        if extra <= 0:
+            return
+        benign = [s for s in self.sites if not s.is_defect and not s.marked_known]
+        # Learned before assets, the least seen first, the longest unseen first among those.
+        benign.sort(key=lambda s: (s.source == "asset", s.runs_seen, s.last_run))
+        drop = {id(s) for s in benign[:extra]}
+        self.sites = [s for s in self.sites if id(s) not in drop]
+
+
+def peaks_of(features: FloatArray, feature_set: int, levels: int) -> FloatArray:
+    """A candidate's log10 peak |detail| (g) per scale from its feature vector (set 4 drops the
+    noise-relative peaks that sets 1-3 put first: railfbg.detect.candidates)."""
+    lo = 0 if feature_set == 4 else levels
+    return np.asarray(features[lo : lo + levels], dtype=np.float64)
