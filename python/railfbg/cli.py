@@ -67,6 +67,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "Markdown + PNG report",
     ),
     "model-info": ("railfbg.detect.commands", "print a detector file's metadata (JSON)"),
+    "trackmap": (
+        "railfbg.detect.trackmap_commands",
+        "track maps: import an asset register, show, export, diff, mark sites",
+    ),
+    "evaluate-routes": (
+        "railfbg.detect.trackmap_commands",
+        "alarms on a line run many times, with track memory; Markdown + PNG report",
+    ),
     "run": (
         "railfbg.edge.commands",
         "the edge daemon: interrogator -> detector -> alerts (one TOML config)",
@@ -107,6 +115,7 @@ NEEDS: dict[str, tuple[str, ...]] = {
     "interrogator-sim": ("numba",),
     "evaluate": ("matplotlib",),
     "evaluate-heldout": ("matplotlib",),
+    "evaluate-routes": ("numba", "matplotlib"),
 }
 
 log = logging.getLogger("railfbg")

@@ -16,6 +16,7 @@ from railfbg.detect.detector import Detector, DetectorStream
 from railfbg.detect.events import Event, EventRule, EventTracker
 from railfbg.detect.features import FeatureStream, features
 from railfbg.detect.rbf import ModelFileError, RBFNetwork, nearest_widths
+from railfbg.detect.trackmap import Site, TrackMap, TrackMapError
 
 __all__ = [
     "Detector",
@@ -28,6 +29,9 @@ __all__ = [
     "FeatureStream",
     "ModelFileError",
     "RBFNetwork",
+    "Site",
+    "TrackMap",
+    "TrackMapError",
     "features",
     "nearest_widths",
 ]

@@ -14,6 +14,7 @@ delay when a front end resampled; 0 on the car, whose block times have it taken 
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 
 import numpy as np
 import numpy.typing as npt
@@ -162,6 +163,10 @@ class DetectorBackend:
         )
         self._events = EventTracker(rule)
         self._early_sent: set[int] = set()  # candidates (first sample) with an early event
+        self.observer: Callable[[Candidate, str, float, float], None] | None = None
+        """Called with every closed candidate, its decision ("none", "crack", "break"), its time
+        (s) and odometer position (m), before its event (if any) is returned: how a track map
+        sees every candidate of a run (railfbg.detect.memory). None: nobody listens."""
         self._n = 0
 
     @property
@@ -256,14 +261,23 @@ class DetectorBackend:
             row = final[c.start]
             if row.ndim == 1:  # one output per class: none, crack, break
                 k, p = self.decision.final(row)
+                self._observe(c, k)
                 concludes = c.start in self._early_sent
                 self._early_sent.discard(c.start)
                 if k != "none" or concludes:
                     s = Segment(c.start, c.end, c.impact, p, k, c.amplitude)
                     out += self._to_events([s])
-            elif float(row) >= self.rule.open_level:
-                out += self._to_events([Segment(c.start, c.end, c.impact, float(row))])
+            else:
+                above = float(row) >= self.rule.open_level
+                self._observe(c, kind_of(float(row), self.rule) if above else "none")
+                if above:
+                    out += self._to_events([Segment(c.start, c.end, c.impact, float(row))])
         return out
+
+    def _observe(self, c: Candidate, kind: str) -> None:
+        if self.observer is not None:
+            t = c.impact / self.features.fs - self.delay_s
+            self.observer(c, kind, t, self.odometry.position(t))
 
     def _score(self, rows: FloatArray) -> FloatArray:
         if rows.shape[0] == 0:

@@ -27,7 +27,9 @@ from railfbg.detect.backend import DetectorBackend
 from railfbg.detect.classes import Calibration, Decision, OperatingPoint
 from railfbg.detect.config import FeatureConfig, Network
 from railfbg.detect.events import Event, EventRule
+from railfbg.detect.memory import RunMemory
 from railfbg.detect.rbf import Committee, ModelFileError, RBFNetwork, load_npz, network_from_arrays
+from railfbg.detect.trackmap import TrackMap
 from railfbg.dsp import Decimator, WaveletCascade
 
 FORMAT = "railfbg.detector"
@@ -128,10 +130,18 @@ class Detector:
             delay_s,
         )
 
-    def stream(self, fs: float, early: bool = False) -> DetectorStream:
+    def stream(
+        self,
+        fs: float,
+        early: bool = False,
+        track_map: TrackMap | None = None,
+        rail: str = "",
+    ) -> DetectorStream:
         """An incremental detector for blocks of acceleration sampled at ``fs`` Hz; with
-        ``early`` (and an early network), also early break events (see :class:`Event`)."""
-        return DetectorStream(self, fs, early)
+        ``early`` (and an early network), also early break events (see :class:`Event`). With
+        ``track_map``, the stream is one run against it (see :meth:`detect`); ``flush`` ends
+        the run and updates the map."""
+        return DetectorStream(self, fs, early, track_map, rail)
 
     def detect(
         self,
@@ -139,15 +149,23 @@ class Detector:
         fs: float,
         speed: float | npt.ArrayLike | None = None,
         position: npt.ArrayLike | None = None,
+        track_map: TrackMap | None = None,
         early: bool = False,
+        rail: str = "",
     ) -> list[Event]:
         """Events in vertical axle-box acceleration (m/s^2) sampled at ``fs`` Hz (with
         ``early``, the early break events too: see :meth:`stream`).
 
         ``speed`` (m/s, a constant or one value per sample; NaN where unknown) selects the
         threshold band and, integrated, gives positions; ``position`` (m per sample, from an
-        odometer) gives positions directly. Without either, positions are NaN."""
-        s = self.stream(fs, early)
+        odometer) gives positions directly. Without either, positions are NaN.
+
+        ``track_map`` (railfbg.detect.TrackMap): the call is one run over (part of) the line
+        on ``rail`` ("left", "right", "" unknown). Positions are aligned on the map's landmarks
+        (events report the corrected position), ``Event.known``/``change`` are set from the
+        map as it was before the run, and then the map learns every candidate of the run
+        (railfbg.detect.memory). Without a map, nothing of this runs."""
+        s = self.stream(fs, early, track_map, rail)
         return s.process(accel, speed, position) + s.flush()
 
 
@@ -171,7 +189,14 @@ class DetectorStream:
     """The front end (resampling, input scale, cascade) and a back end: blocks in, events out;
     identical to ``Detector.detect`` on the concatenated signal."""
 
-    def __init__(self, detector: Detector, fs: float, early: bool = False) -> None:
+    def __init__(
+        self,
+        detector: Detector,
+        fs: float,
+        early: bool = False,
+        track_map: TrackMap | None = None,
+        rail: str = "",
+    ) -> None:
         fc = detector.features
         if not (np.isfinite(fs) and fs >= fc.fs):
             raise ValueError(f"the signal's rate {fs} Hz is below the model's {fc.fs} Hz")
@@ -182,6 +207,11 @@ class DetectorStream:
         self._cascade = WaveletCascade(fc.wavelet, fc.levels, [0.0] * fc.levels)
         self.backend = detector.backend(early, delay_s)
         self._n_in = 0
+        self.memory: RunMemory | None = None
+        """The run against a track map (None without one)."""
+        if track_map is not None:
+            self.memory = RunMemory(track_map, fc, rail)
+            self.backend.observer = self.memory.seen
 
     @property
     def delay_s(self) -> float:
@@ -215,13 +245,27 @@ class DetectorStream:
         a = np.ascontiguousarray(accel, dtype=np.float64)
         if a.ndim != 1:
             raise ValueError(f"accel must be 1-D vertical acceleration, not {a.shape}")
-        self.backend.odometry.track(self._n_in / self.fs, a.size, self.fs, speed, position)
+        odo = self.backend.odometry
+        t0 = self._n_in / self.fs
+        odo.track(t0, a.size, self.fs, speed, position)
         self._n_in += a.size
         x = a if self._resample is None else self._resample.process(a)
         x = x * self.detector.features.input_scale
-        return self.backend.feed(x, self._cascade.process(x).details)
+        events = self.backend.feed(x, self._cascade.process(x).details)
+        if self.memory is None:
+            return events
+        if a.size:
+            self.memory.span(odo.position(t0))
+            self.memory.span(odo.position((self._n_in - 1) / self.fs))
+        return self.memory.annotate(events)
 
     def flush(self) -> list[Event]:
-        """End of the recording: the events still open."""
+        """End of the recording: the events still open (with a track map: the run ends, and
+        the map learns what it saw)."""
         z = np.zeros(max(self._cascade.delays))
-        return self.backend.flush((z, self._cascade.process(z).details))
+        events = self.backend.flush((z, self._cascade.process(z).details))
+        if self.memory is None:
+            return events
+        events = self.memory.annotate(events)
+        self.memory.finish()
+        return events

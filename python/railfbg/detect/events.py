@@ -40,6 +40,12 @@ class Event:
     candidate: int = -1
     """The candidate's first sample at the model rate: links an early event to its final one
     (-1 for the per-sample detector, which has no candidates)."""
+    known: bool = False
+    """With a track map: the event matches a benign site the map held before this run, with a
+    like signature (railfbg.detect.trackmap). Never True at a defect site."""
+    change: bool = False
+    """With a track map: the event is at a known benign site whose signature grew markedly (its
+    peak more than twice beyond the site's spread): reported, not known."""
 
 
 @dataclass(frozen=True)

@@ -127,7 +127,7 @@ class Site:
         self.mean = mean.tolist()
 
     def compare(self, peaks: FloatArray) -> str:
-        """"like", "change" (some scale above the like band by more than
+        """ "like", "change" (some scale above the like band by more than
         :data:`CHANGE_FACTOR`) or "unlike" for a candidate's log10 peaks against this site.
         A site with no signature yet (an asset never passed) is like anything."""
         if self.n == 0 or len(self.mean) != peaks.size:
@@ -290,7 +290,9 @@ class TrackMap:
 
     # -- queries and marks -----------------------------------------------------------------
 
-    def near(self, position_m: float, rail: str = "", tolerance_m: float | None = None) -> Site | None:
+    def near(
+        self, position_m: float, rail: str = "", tolerance_m: float | None = None
+    ) -> Site | None:
         """The nearest site on ``rail`` (either side unknown matches any) within the tolerance
         of ``position_m``, or None. A defect site wins over a benign one in reach: what is near
         a defect is judged by the defect."""

@@ -1,0 +1,131 @@
+"""One detector run against a track map: alignment, ``Event.known``, and what the map learns.
+
+:class:`RunMemory` listens to the back end's closed candidates (``DetectorBackend.observer``),
+keeps the run's odometry aligned on the map's landmarks as they are passed (railfbg.detect.align,
+re-estimated at every candidate from all the run's candidates so far), annotates each event as
+it comes out (corrected position, ``known``, ``change``), and at the end of the run
+(:meth:`finish`, called by the stream's ``flush``) adds every candidate to the map with the run's
+final alignment, and makes the site of every alarm a defect site. The map is read, never
+written, until then: ``known`` always refers to the map as it was before the run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+import numpy.typing as npt
+
+from railfbg.detect.align import IDENTITY, Alignment, align
+from railfbg.detect.candidates import Candidate
+from railfbg.detect.config import FeatureConfig
+from railfbg.detect.events import Event
+from railfbg.detect.trackmap import Observation, Site, TrackMap, peaks_of
+
+FloatArray = npt.NDArray[np.float64]
+ALIGN_WINDOW = 400
+"""Candidates the running alignment uses (the latest): bounded work per candidate."""
+
+
+def trusted(site: Site) -> bool:
+    """Whether a benign site is established enough to make an event known: marked known, an
+    asset, or learned and seen on at least half the runs that passed it."""
+    if site.is_defect:
+        return False
+    if site.marked_known or site.source == "asset":
+        return True
+    return site.runs_seen >= 1 and site.runs_seen >= 0.5 * max(site.runs_passed, 1)
+
+
+class RunMemory:
+    """See the module doc. ``rail`` is the rail this detector's sensor sits over ("" unknown)."""
+
+    def __init__(self, track_map: TrackMap, features: FeatureConfig, rail: str = "") -> None:
+        if features.kind != "event":
+            raise ValueError("a track map needs the candidate detector (features kind 'event')")
+        self.map = track_map
+        self.rail = rail
+        self._set = features.candidates.features
+        self._levels = features.levels
+        self._marks = track_map.landmarks(rail)
+        self._odo: list[float] = []
+        self._peaks: list[FloatArray] = []
+        self._kinds: list[str] = []
+        self._by_start: dict[int, int] = {}
+        self._alarms: list[tuple[float, str]] = []  # odometer m, kind
+        self._span: list[float] = []
+        self._changes: list[Event] = []  # change events of candidates the network called none
+        self.alignment: Alignment = IDENTITY
+
+    def seen(self, c: Candidate, kind: str, t: float, position_m: float) -> None:
+        """The back end's observer: one closed candidate at odometer ``position_m`` (m)."""
+        if not math.isfinite(position_m):
+            return  # no odometry: nothing to place on the map
+        self._by_start[c.start] = len(self._odo)
+        self._odo.append(position_m)
+        self._peaks.append(peaks_of(c.features, self._set, self._levels))
+        self._kinds.append(kind)
+        if self._marks.size:
+            self.alignment = align(self._odo[-ALIGN_WINDOW:], self._marks)
+        if kind == "none":
+            # The network saw nothing, but a known site's grown signature is still reported.
+            pos = float(self.alignment.apply(position_m))
+            site = self.map.near(pos, self.rail)
+            if (
+                site is not None
+                and trusted(site)
+                and site.runs_seen > 0
+                and site.compare(self._peaks[-1]) == "change"
+            ):
+                e = Event(t, position_m, "crack", 0.0, c.amplitude, candidate=c.start)
+                self._changes.append(e)
+
+    def span(self, position_m: float) -> None:
+        """An odometer position (m) the run reached (the block ends)."""
+        if math.isfinite(position_m):
+            self._span.append(position_m)
+
+    def annotate(self, events: list[Event]) -> list[Event]:
+        """The events with corrected positions and ``known`` / ``change`` (module doc), and
+        the change events of candidates the network called "none" (kind "crack", score 0)."""
+        if self._changes:
+            events = sorted(events + self._changes, key=lambda e: e.t)
+            self._changes = []
+        out = []
+        for e in events:
+            pos = float(self.alignment.apply(e.position_m))
+            i = self._by_start.get(e.candidate)
+            if e.stage != "final" or e.kind == "none" or i is None:
+                out.append(dataclasses.replace(e, position_m=pos))
+                continue
+            known = change = False
+            site = self.map.near(pos, self.rail)
+            if site is not None and not site.is_defect:
+                verdict = site.compare(self._peaks[i])
+                change = verdict == "change" and site.runs_seen > 0
+                # A person's mark outweighs an unlike signature (another speed, another car),
+                # never a change.
+                like = verdict == "like" or (site.marked_known and verdict != "change")
+                known = like and trusted(site)
+            if not known:
+                self._alarms.append((e.position_m, e.kind))
+            out.append(dataclasses.replace(e, position_m=pos, known=known, change=change))
+        return out
+
+    def finish(self, now: float | None = None) -> None:
+        """End of the run: the map learns what the run saw (module doc)."""
+        if self._marks.size and self._odo:
+            self.alignment = align(self._odo, self._marks)
+        fix = self.alignment.apply
+        obs = [
+            Observation(float(fix(x)), p, k, self.rail)
+            for x, p, k in zip(self._odo, self._peaks, self._kinds, strict=True)
+        ]
+        span = None
+        if self._span:
+            lo, hi = fix(min(self._span)), fix(max(self._span))
+            span = (float(lo), float(hi))
+        alarms = [(float(fix(x)), k, self.rail) for x, k in self._alarms]
+        self.map.observe(obs, span, alarms, time.time() if now is None else now)
