@@ -43,7 +43,7 @@ def _nearest(sorted_marks: FloatArray, x: FloatArray) -> FloatArray:
     """Distance from each of ``x`` to the nearest of ``sorted_marks`` (non-empty)."""
     k = np.clip(np.searchsorted(sorted_marks, x), 1, sorted_marks.size - 1)
     if sorted_marks.size == 1:
-        return np.abs(x - sorted_marks[0])
+        return np.asarray(np.abs(x - sorted_marks[0]))
     left, right = sorted_marks[k - 1], sorted_marks[k]
     return np.asarray(np.minimum(np.abs(x - left), np.abs(x - right)))
 
@@ -81,7 +81,7 @@ def align(
     # Ties go to the smallest correction (no evidence, no correction).
     cost = np.abs(scales - 1)[:, None] / max_scale_error + np.abs(offsets)[None, :] / max_offset_m
     tied = score >= best_score - 1e-9
-    i, j = np.unravel_index(np.argmin(np.where(tied, cost, np.inf)), score.shape)
+    i, j = (int(v) for v in np.unravel_index(np.argmin(np.where(tied, cost, np.inf)), score.shape))
     best = (float(offsets[j]), float(scales[i]))
     if best_score == 0.0:
         return IDENTITY

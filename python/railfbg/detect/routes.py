@@ -91,7 +91,7 @@ def _line_items(seed: int) -> list[Any]:
     items = []
     for pos, kind in FEATURES:
         params = {k: float(v * rng.uniform(0.5, 1.5)) for k, v in ITEM_KINDS[kind][1].items()}
-        items.append(TrackItem(kind, pos, **params))
+        items.append(TrackItem(kind, pos, **params))  # type: ignore[arg-type]
     return items
 
 

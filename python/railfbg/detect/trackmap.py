@@ -16,7 +16,8 @@ The rules (docs/detection.md, "Track memory"):
 - nothing dangerous is learned away: an event that is not known makes its site a defect site,
   which is never known and never evicted until :meth:`TrackMap.mark_repaired`;
 - a known site whose peak grows by more than a factor 2 beyond its spread is a *change*: the
-  event is reported (``known`` False, ``change`` True) and the site becomes a defect site;
+  event is reported (``known`` False, ``change`` True; a candidate the network called "none"
+  gives an event of kind "crack") and the site becomes a defect site;
 - ``confidence`` says how sure the map is of a site: runs that saw it over runs that passed it,
   shrunk towards 0 for few runs.
 
@@ -56,7 +57,8 @@ LIKE_SIGMAS = 3.0
 """A candidate's signature is like its site's when every scale's log10 peak lies within this
 many spreads of the site's mean."""
 CHANGE_FACTOR = 2.0
-"""A known site's peak that grows by more than this factor beyond its like band is a change."""
+"""A known site's peak that grows by more than this factor beyond one spread above its mean is
+a change (checked before the like band: a site with a wide spread calls a change sooner)."""
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -127,16 +129,17 @@ class Site:
         self.mean = mean.tolist()
 
     def compare(self, peaks: FloatArray) -> str:
-        """ "like", "change" (some scale above the like band by more than
-        :data:`CHANGE_FACTOR`) or "unlike" for a candidate's log10 peaks against this site.
-        A site with no signature yet (an asset never passed) is like anything."""
+        """The verdict on a candidate's log10 peaks against this site: "change" (some scale's
+        peak more than :data:`CHANGE_FACTOR` times above the mean plus one spread), "like"
+        (every scale within :data:`LIKE_SIGMAS` spreads of the mean) or "unlike". A site with
+        no signature yet (an asset never passed) is like anything."""
         if self.n == 0 or len(self.mean) != peaks.size:
             return "like"
         mean = np.asarray(self.mean)
-        band = LIKE_SIGMAS * self.spread()
-        over = peaks - (mean + band)
-        if np.any(over > math.log10(CHANGE_FACTOR)):
+        spread = self.spread()
+        if np.any(peaks - (mean + spread) > math.log10(CHANGE_FACTOR)):
             return "change"
+        band = LIKE_SIGMAS * spread
         return "like" if bool(np.all(np.abs(peaks - mean) <= band)) else "unlike"
 
     def to_dict(self) -> dict[str, Any]:
@@ -372,13 +375,17 @@ class TrackMap:
                 if lo - self.tolerance_m <= s.chainage_m <= hi + self.tolerance_m:
                     s.runs_passed += 1
         seen: set[int] = set()
+        created: set[int] = set()  # sites this run found first: nothing was there before
         for o in observations:
-            s = self.near(o.position_m, o.rail)
-            if s is None:
+            found = self.near(o.position_m, o.rail)
+            if found is None:
                 s = Site(float(o.position_m), o.rail, "feature", "learned")
                 s.runs_passed = 1
                 self._insert(s)
-            elif s.source == "learned" and not s.is_defect and s.n:
+                created.add(id(s))
+            else:
+                s = found
+            if s.source == "learned" and not s.is_defect and s.n:
                 # A learned site's place is the mean of its sightings (the map's frame).
                 s.chainage_m += (o.position_m - s.chainage_m) / (s.n + 1)
             s.add(np.asarray(o.peaks, dtype=np.float64))
@@ -389,15 +396,15 @@ class TrackMap:
                     s.first_run, s.first_time = run, t
                 s.last_run, s.last_time = run, t
         for pos, kind, rail in alarms:
-            s = self.near(pos, rail)
-            if s is None:
-                s = Site(float(pos), rail, kind, "defect", first_run=run, last_run=run)
-                self._insert(s)
-            elif not s.is_defect:
-                s.was, s.kind, s.source, s.marked_known = s.kind, kind, "defect", False
+            hit = self.near(pos, rail)
+            if hit is None:
+                self._insert(Site(float(pos), rail, kind, "defect", first_run=run, last_run=run))
+            elif not hit.is_defect:
+                was = "" if id(hit) in created else hit.kind
+                hit.was, hit.kind, hit.source, hit.marked_known = was, kind, "defect", False
             elif kind == "break":
-                s.kind = "break"  # a crack that became a break stays a break
-        self.sites.sort(key=lambda s: s.chainage_m)
+                hit.kind = "break"  # a crack that became a break stays a break
+        self.sites.sort(key=lambda x: x.chainage_m)
         self._bound()
 
     def _insert(self, s: Site) -> None:

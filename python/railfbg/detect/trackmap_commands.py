@@ -218,9 +218,11 @@ def _evaluate_routes(args: argparse.Namespace) -> int:
     lines = []
     show = bar(n * args.lines, "runs")
     for k in range(args.lines):
-        runs = routes.route_runs(
-            args.history, args.tests, args.seed + k, lambda i, k=k: show(k * n + i)
-        )
+
+        def step(i: int, k: int = k) -> None:
+            show(k * n + i)
+
+        runs = routes.route_runs(args.history, args.tests, args.seed + k, step)
         lines.append(routes.evaluate_routes(det, runs, args.history))
     result = routes.combine(lines)
     args.output.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,367 @@
+"""Track memory: the map file, the asset register, alignment, and the rules of Event.known.
+
+The detector here is the real candidate stage with a toy network whose rule is known (on the
+finest scale's log10 peak, input 0: above 0.5 a crack, above 1.5 a break), so each test knows
+what the detector calls, and the map's decisions are what is under test.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+import pytest
+
+from railfbg.cli import main
+from railfbg.detect import Detector, Event, Site, TrackMap, TrackMapError
+from railfbg.detect.align import align
+from railfbg.detect.config import FeatureConfig
+from railfbg.detect.trackmap import Observation
+
+FS = 1000.0
+SPEED = 20.0
+PULSE = np.array([1.0, -0.8, 0.5, -0.3, 0.15, -0.05])
+
+
+class Rule:
+    """Toy network on input 0 (log10 peak |d1|): above 0.5 a crack, above 1.5 a break."""
+
+    n_inputs = FeatureConfig(kind="event").n_features
+
+    def predict(self, x: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        f = np.atleast_2d(np.asarray(x, dtype=np.float64))[:, 0]
+        k = (f > 0.5).astype(int) + (f > 1.5).astype(int)
+        out: npt.NDArray[np.float64] = np.eye(3)[k] * 0.9 + 0.05
+        return out
+
+
+def rule_detector() -> Detector:
+    return Detector(Rule(), FeatureConfig(kind="event"))
+
+
+def line(
+    impacts: list[tuple[float, float]],
+    *,
+    length: float = 400.0,
+    seed: int = 0,
+    offset: float = 0.0,
+    scale: float = 1.0,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """A run at 20 m/s: white noise (0.05 m/s^2) and a short ringing impact of amplitude
+    (m/s^2) at each true chainage (m); returns (accel, odometer = offset + scale * chainage)."""
+    n = int(length / SPEED * FS)
+    x = np.random.default_rng(seed).normal(0.0, 0.05, n)
+    for pos, amp in impacts:
+        k = round(pos / SPEED * FS)
+        x[k : k + PULSE.size] += amp * PULSE
+    return x, offset + scale * np.arange(n) * SPEED / FS
+
+
+def alarms(events: list[Event]) -> list[Event]:
+    return [e for e in events if e.stage == "final" and e.kind != "none" and not e.known]
+
+
+def at(events: list[Event], pos: float, tol: float = 1.0) -> list[Event]:
+    return [e for e in events if abs(e.position_m - pos) <= tol]
+
+
+# -- files --------------------------------------------------------------------------------
+
+
+def _sample_map() -> TrackMap:
+    tm = TrackMap(max_sites=50, tolerance_m=1.2)
+    tm.sites.append(Site(10.0, "left", "bolted_joint", "asset"))
+    tm.observe(
+        [Observation(10.2, np.array([0.1, -0.2, -0.3, -0.5]), "none", "left")],
+        (0.0, 100.0),
+        now=1.7e9,
+    )
+    tm.observe([], (0.0, 100.0), alarms=[(55.0, "break", "")], now=1.7e9 + 60)
+    return tm
+
+
+def test_save_load_round_trip(tmp_path: Path) -> None:
+    tm = _sample_map()
+    p = tmp_path / "line.json"
+    tm.save(p)
+    back = TrackMap.load(p)
+    assert back.to_dict() == tm.to_dict()
+    assert [s.kind for s in back.sites] == ["bolted_joint", "break"]
+    joint = back.sites[0]
+    assert (joint.runs_seen, joint.runs_passed, joint.n) == (1, 2, 1)
+    assert joint.confidence == pytest.approx((1 + 1) / (2 + 1 + 1))
+    assert joint.last_time == 1.7e9 and np.isnan(back.sites[1].first_time)
+    assert back.runs == 2 and back.max_sites == 50 and back.tolerance_m == 1.2
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["line.json"]  # no temporary left
+
+
+@pytest.mark.parametrize(
+    ("text", "what"),
+    [
+        ("{not json", "not JSON"),
+        (json.dumps({"format": "railfbg.detector", "version": 1}), "format is not"),
+        (json.dumps({"format": "railfbg.trackmap", "version": 99}), "version 99"),
+        (
+            json.dumps(
+                {
+                    "format": "railfbg.trackmap",
+                    "version": 1,
+                    "runs": 0,
+                    "max_sites": 5,
+                    "tolerance_m": 1.0,
+                    "sites": [{"chainage_m": 1.0, "source": "rumour"}],
+                }
+            ),
+            "bad track map contents",
+        ),
+    ],
+)
+def test_corrupt_or_foreign_map_is_one_line_naming_the_file(
+    tmp_path: Path, text: str, what: str
+) -> None:
+    p = tmp_path / "m.json"
+    p.write_text(text)
+    with pytest.raises(TrackMapError, match=what) as exc:
+        TrackMap.load(p)
+    assert str(exc.value).startswith(str(p)) and "\n" not in str(exc.value)
+    assert isinstance(exc.value, ValueError)
+
+
+def test_from_assets(tmp_path: Path) -> None:
+    p = tmp_path / "assets.csv"
+    p.write_text("chainage_m,kind,rail\n100.0,bolted_joint,left\n\n820,frog,\n")
+    tm = TrackMap.from_assets(p)
+    assert [(s.chainage_m, s.kind, s.rail, s.source) for s in tm.sites] == [
+        (100.0, "bolted_joint", "left", "asset"),
+        (820.0, "frog", "", "asset"),
+    ]
+    assert tm.sites[0].confidence == 0.5  # a register entry counts as one sighting of one
+
+
+@pytest.mark.parametrize(
+    ("text", "where", "what"),
+    [
+        ("chainage,kind\n1,frog\n", 1, "header"),
+        ("chainage_m,kind\n1,frog\nabc,frog\n", 3, "not a number"),
+        ("chainage_m,kind,rail\n1,frog,middle\n", 2, "rail 'middle'"),
+        ("chainage_m,kind\n1,frog\n2,break\n", 3, "not an asset kind"),
+        ("chainage_m,kind\nnan,frog\n", 2, "not finite"),
+        ("chainage_m,kind,rail\n1,frog,left,x\n", 2, "4 fields"),
+    ],
+)
+def test_from_assets_errors_name_file_and_line(
+    tmp_path: Path, text: str, where: int, what: str
+) -> None:
+    p = tmp_path / "assets.csv"
+    p.write_text(text)
+    with pytest.raises(TrackMapError, match=what) as exc:
+        TrackMap.from_assets(p)
+    assert str(exc.value).startswith(f"{p}:{where}:")
+
+
+# -- alignment ------------------------------------------------------------------------------
+
+
+def test_alignment_recovers_offset_and_scale() -> None:
+    marks = np.array([20.0, 47.0, 95.0, 150.0, 160.0, 233.0, 300.0, 371.0])
+    offset, scale = 2.6, 1.0025  # chainage = offset + scale * odometer
+    odo = (marks - offset) / scale
+    strays = np.array([5.0, 120.0, 260.0])  # candidates at no landmark
+    a = align(np.concatenate([odo, strays]), marks)
+    assert a.matched == marks.size
+    assert a.offset_m == pytest.approx(offset, abs=1e-6)
+    assert a.scale == pytest.approx(scale, abs=1e-9)
+    np.testing.assert_allclose(a.apply(odo), marks, atol=1e-6)
+
+
+def test_alignment_without_landmarks_is_the_identity() -> None:
+    a = align([10.0, 20.0], [])
+    assert (a.offset_m, a.scale, a.matched) == (0.0, 1.0, 0)
+    assert align([10.0], [500.0]).matched == 0  # out of reach: no evidence
+
+
+def test_detect_reports_the_position_aligned_on_the_asset_register(tmp_path: Path) -> None:
+    joints = [50.0, 130.0, 210.0, 290.0, 370.0]
+    p = tmp_path / "assets.csv"
+    p.write_text("chainage_m,kind\n" + "".join(f"{c},bolted_joint\n" for c in joints))
+    tm = TrackMap.from_assets(p)
+    x, odo = line([(c, 5.0) for c in joints], offset=-2.5, scale=1.003)  # joints call cracks
+    events = rule_detector().detect(x, FS, position=odo, track_map=tm)
+    assert len(events) == len(joints) and all(e.known for e in events)
+    np.testing.assert_allclose([e.position_m for e in events], joints, atol=0.05)
+    assert all(s.runs_seen == 1 and s.n == 1 for s in tm.sites)
+
+
+# -- the rules ------------------------------------------------------------------------------
+
+
+def test_a_learned_joint_becomes_known_after_history_runs() -> None:
+    det, tm = rule_detector(), TrackMap()
+    joint = 150.0
+    # Two history runs: the joint gives a candidate the detector does not call (peak 2).
+    for seed, offset in ((1, 0.0), (2, 1.5)):
+        x, odo = line([(joint, 2.0), (300.0, 2.0)], seed=seed, offset=offset)
+        assert alarms(det.detect(x, FS, position=odo, track_map=tm)) == []
+    site = tm.near(joint)
+    assert site is not None and site.source == "learned" and site.runs_seen == 2
+    # A harder pass calls it a crack: a like signature at a site seen on every run, so known.
+    x, odo = line([(joint, 3.5), (300.0, 2.0)], seed=3, offset=-1.0)
+    events = det.detect(x, FS, position=odo, track_map=tm)
+    assert [e.kind for e in events] == ["crack"] and events[0].known and not events[0].change
+    # The same pass with no history raises the alarm.
+    assert [e.known for e in det.detect(x, FS, position=odo, track_map=TrackMap())] == [False]
+
+
+def test_a_break_at_a_learned_site_is_never_known() -> None:
+    det, tm = rule_detector(), TrackMap()
+    for seed in (1, 2, 3):
+        x, odo = line([(150.0, 2.0), (300.0, 2.0)], seed=seed)
+        det.detect(x, FS, position=odo, track_map=tm)
+    for seed in (4, 5, 6):  # the rail breaks at the joint; the next runs see the same break
+        x, odo = line([(150.0, 60.0), (300.0, 2.0)], seed=seed)
+        events = det.detect(x, FS, position=odo, track_map=tm)
+        assert [(e.kind, e.known) for e in events] == [("break", False)]
+    site = tm.near(150.0)
+    assert site is not None and site.is_defect and site.kind == "break" and site.was == "feature"
+    assert site.confidence == 0.0
+
+
+def test_a_break_seen_again_and_again_stays_an_alarm_until_repaired() -> None:
+    det, tm = rule_detector(), TrackMap()
+    for seed in range(4):
+        x, odo = line([(220.0, 60.0)], seed=seed)
+        assert [e.known for e in det.detect(x, FS, position=odo, track_map=tm)] == [False]
+    assert [s.kind for s in tm.defects()] == ["break"]
+    cleared = tm.mark_repaired(220.0)
+    assert cleared is not None and tm.defects() == [] and tm.near(220.0) is None
+    assert tm.mark_repaired(220.0) is None  # nothing left to repair
+
+
+def test_repairing_a_defect_at_a_feature_restores_the_feature() -> None:
+    tm = TrackMap([Site(100.0, "", "frog", "asset")])
+    tm.observe([], (0.0, 400.0), alarms=[(100.3, "crack", "")])
+    assert tm.sites[0].is_defect and tm.sites[0].was == "frog"
+    tm.mark_repaired(100.0)
+    s = tm.sites[0]
+    assert (s.kind, s.source, s.n, s.runs_seen) == ("frog", "asset", 0, 0)
+
+
+def test_a_signature_that_more_than_doubles_is_a_change() -> None:
+    det, tm = rule_detector(), TrackMap()
+    for seed in range(4):
+        x, odo = line([(150.0, 1.0)], seed=seed)  # a quiet joint: a candidate, not called
+        det.detect(x, FS, position=odo, track_map=tm)
+    x, odo = line([(150.0, 3.0)], seed=9)  # its peak three times higher: still not called
+    events = det.detect(x, FS, position=odo, track_map=tm)
+    assert [(e.kind, e.known, e.change) for e in events] == [("crack", False, True)]
+    site = tm.near(150.0)
+    assert site is not None and site.is_defect
+
+
+def test_marking_a_false_alarm_makes_it_known() -> None:
+    det, tm = rule_detector(), TrackMap()
+    x, odo = line([(150.0, 5.0)], seed=1)
+    assert not det.detect(x, FS, position=odo, track_map=tm)[0].known
+    tm.mark_known(150.0, kind="bolted_joint")
+    site = tm.near(150.0)
+    assert site is not None and not site.is_defect and site.kind == "bolted_joint"
+    x, odo = line([(150.0, 5.0)], seed=2, offset=0.7)
+    assert [e.known for e in det.detect(x, FS, position=odo, track_map=tm)] == [True]
+
+
+def test_the_map_stays_bounded_and_keeps_defects() -> None:
+    tm = TrackMap(max_sites=10)
+    peaks = np.zeros(4)
+    tm.observe([Observation(1000.0 + 10 * k, peaks, "none") for k in range(5)], (990, 1060))
+    tm.observe([Observation(1000.0 + 10 * k, peaks, "none") for k in range(5)], (990, 1060))
+    tm.observe([], (0, 500), alarms=[(250.0, "break", "")])
+    tm.observe([Observation(float(k * 5), peaks, "none") for k in range(30)], (0, 150))
+    assert len(tm) == 10
+    assert [s.chainage_m for s in tm.defects()] == [250.0]
+    # The sites seen twice outlive the ones seen once.
+    assert sum(1 for s in tm.sites if s.chainage_m >= 1000.0) == 5
+
+
+GOLDEN = [  # the events of this signal before track memory existed (commit 3811cf6)
+    ("0x1.3fdf3b645a1cbp+1", "0x1.8fd70a3d70a3fp+5", "crack", "0x1.e9e20dabcd6cdp+1", 2480),
+    ("0x1.7fef9db22d0e5p+2", "0x1.dfeb851eb8520p+6", "break", "0x1.30c292cd0092cp+5", 5972),
+    ("0x1.3ff7ced916873p+3", "0x1.8ff5c28f5c291p+7", "break", "0x1.7d881b7936c50p+8", 9962),
+    ("0x1.eff7ced916873p+3", "0x1.35fae147ae149p+8", "crack", "0x1.30dbb14fec4d9p+4", 15472),
+    ("0x1.37fbe76c8b439p+4", "0x1.85fae147ae148p+8", "break", "0x1.3136ca9e053a0p+7", 19464),
+]
+
+
+def test_detect_without_a_map_is_unchanged_bit_for_bit() -> None:
+    x, odo = line([(50, 3.0), (120, 30.0), (200, 300.0), (310, 15.0), (390, 120.0)], seed=4)
+    det = rule_detector()
+    events = det.detect(x, FS, position=odo)
+    got = [(e.t.hex(), e.position_m.hex(), e.kind, e.amplitude.hex(), e.candidate) for e in events]
+    assert got == GOLDEN
+    assert all(e.score.hex() == "0x1.e666666666667p-1" for e in events)  # 0.9 + 0.05
+    assert not any(e.known or e.change for e in events)
+    # An empty map reads nothing and aligns nothing: the same events, bit for bit.
+    assert det.detect(x, FS, position=odo, track_map=TrackMap()) == events
+
+
+def test_a_map_needs_the_candidate_detector() -> None:
+    from railfbg.detect.rbf import RBFNetwork
+
+    fc = FeatureConfig()
+    net = RBFNetwork.fit(
+        np.random.default_rng(0).normal(size=(40, fc.n_features)),
+        np.random.default_rng(1).random(40),
+        n_hidden=4,
+        seed=0,
+    )
+    with pytest.raises(ValueError, match="candidate detector"):
+        Detector(net, fc).detect(np.zeros(100), FS, track_map=TrackMap())
+
+
+# -- the command ----------------------------------------------------------------------------
+
+
+def test_trackmap_command_import_show_export_diff_mark(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assets = tmp_path / "assets.csv"
+    assets.write_text("chainage_m,kind\n100,bolted_joint\n820,frog\n")
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    assert main(["trackmap", "import", str(assets), "-o", str(a)]) == 0
+    tm = TrackMap.load(a)
+    tm.observe([], (0, 1000), alarms=[(820.2, "break", ""), (500.0, "crack", "")])
+    tm.save(b)
+    capsys.readouterr()
+    assert main(["trackmap", "diff", str(a), str(b)]) == 0
+    out = capsys.readouterr().out
+    assert "~     820.00  frog (asset) -> break (defect)" in out
+    assert "+     500.00  crack (defect)" in out and "2 differences" in out
+    assert main(["trackmap", "show", str(b)]) == 0
+    assert "3 sites, 1 runs, 2 defect sites" in capsys.readouterr().out
+    csv_out = tmp_path / "b.csv"
+    assert main(["trackmap", "export", str(b), "-o", str(csv_out)]) == 0
+    rows = csv_out.read_text().splitlines()
+    assert rows[0].startswith("chainage_m,rail,kind,source") and len(rows) == 4
+    assert main(["trackmap", "export", str(b), "--format", "json"]) == 0
+    assert [d["kind"] for d in json.loads(capsys.readouterr().out)] == [
+        "bolted_joint",
+        "crack",
+        "break",
+    ]
+    assert main(["trackmap", "mark", str(b), "820", "repaired"]) == 0
+    assert TrackMap.load(b).near(820.0).kind == "frog"  # type: ignore[union-attr]
+    assert main(["trackmap", "mark", str(b), "820", "repaired"]) == 1
+    assert "no defect site" in capsys.readouterr().err
+
+
+def test_trackmap_command_bad_files_are_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bad = tmp_path / "bad.csv"
+    bad.write_text("chainage_m,kind\n12,\n")
+    assert main(["trackmap", "import", str(bad), "-o", str(tmp_path / "m.json")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert f"{bad}:2: kind '' is not an asset kind" in err and "\n" not in err
+    assert main(["trackmap", "show", str(bad)]) == 1
+    assert "not a track map" in capsys.readouterr().err
