@@ -210,7 +210,7 @@ class DetectorStream:
         self.memory: RunMemory | None = None
         """The run against a track map (None without one)."""
         if track_map is not None:
-            self.memory = RunMemory(track_map, fc, rail)
+            self.memory = RunMemory(track_map, fc, rail, self.backend.odometry.position)
             self.backend.observer = self.memory.seen
 
     @property

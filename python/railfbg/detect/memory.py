@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 
 import numpy as np
 import numpy.typing as npt
@@ -40,9 +41,17 @@ def trusted(site: Site) -> bool:
 
 
 class RunMemory:
-    """See the module doc. ``rail`` is the rail this detector's sensor sits over ("" unknown)."""
+    """See the module doc. ``rail`` is the rail this detector's sensor sits over ("" unknown);
+    ``odometer(t)`` the run's odometer (m) at stream time t (s), for the speed at a candidate
+    (the signatures are fitted against speed)."""
 
-    def __init__(self, track_map: TrackMap, features: FeatureConfig, rail: str = "") -> None:
+    def __init__(
+        self,
+        track_map: TrackMap,
+        features: FeatureConfig,
+        rail: str = "",
+        odometer: Callable[[float], float] | None = None,
+    ) -> None:
         if features.kind != "event":
             raise ValueError("a track map needs the candidate detector (features kind 'event')")
         self.map = track_map
@@ -53,6 +62,8 @@ class RunMemory:
         self._odo: list[float] = []
         self._peaks: list[FloatArray] = []
         self._kinds: list[str] = []
+        self._speeds: list[float] = []
+        self._odometer = odometer
         self._by_start: dict[int, int] = {}
         self._alarms: list[tuple[float, str]] = []  # odometer m, kind
         self._span: list[float] = []
@@ -67,6 +78,7 @@ class RunMemory:
         self._odo.append(position_m)
         self._peaks.append(peaks_of(c.features, self._set, self._levels))
         self._kinds.append(kind)
+        self._speeds.append(self._speed(t))
         if self._marks.size:
             self.alignment = align(self._odo[-ALIGN_WINDOW:], self._marks)
         if kind == "none":
@@ -77,10 +89,17 @@ class RunMemory:
                 site is not None
                 and trusted(site)
                 and site.runs_seen > 0
-                and site.compare(self._peaks[-1]) == "change"
+                and site.compare(self._peaks[-1], self._speeds[-1]) == "change"
             ):
                 e = Event(t, position_m, "crack", 0.0, c.amplitude, candidate=c.start)
                 self._changes.append(e)
+
+    def _speed(self, t: float) -> float:
+        """m/s over the half second before ``t`` (what the odometer knows by then)."""
+        dt = min(0.5, t)
+        if self._odometer is None or not dt > 0:
+            return float("nan")
+        return abs(self._odometer(t) - self._odometer(t - dt)) / dt
 
     def span(self, position_m: float) -> None:
         """An odometer position (m) the run reached (the block ends)."""
@@ -103,7 +122,7 @@ class RunMemory:
             known = change = False
             site = self.map.near(pos, self.rail)
             if site is not None and not site.is_defect:
-                verdict = site.compare(self._peaks[i])
+                verdict = site.compare(self._peaks[i], self._speeds[i])
                 change = verdict == "change" and site.runs_seen > 0
                 # A person's mark outweighs an unlike signature (another speed, another car),
                 # never a change.
@@ -120,8 +139,8 @@ class RunMemory:
             self.alignment = align(self._odo, self._marks)
         fix = self.alignment.apply
         obs = [
-            Observation(float(fix(x)), p, k, self.rail)
-            for x, p, k in zip(self._odo, self._peaks, self._kinds, strict=True)
+            Observation(float(fix(x)), p, k, self.rail, v)
+            for x, p, k, v in zip(self._odo, self._peaks, self._kinds, self._speeds, strict=True)
         ]
         span = None
         if self._span:

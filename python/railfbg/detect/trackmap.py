@@ -1,8 +1,9 @@
 """Track memory: the sites along a line, learned run by run, so that only what is new alarms.
 
 A :class:`TrackMap` holds :class:`Site` s: places along the line (chainage in m, the rail) where
-the axle box is shaken, with the signature of what shook it: per wavelet scale the mean and
-spread of log10 of the candidate's peak detail (g), over the runs that saw it. Sites come from
+the axle box is shaken, with the signature of what shook it: per wavelet scale log10 of the
+candidate's peak detail (g), fitted against log10 speed over the runs that saw it, and its
+spread about that fit. Sites come from
 an asset register (``source="asset"``: joints, frogs, switches the railway knows of), from
 candidates seen on earlier runs (``"learned"``, kind ``"feature"``), or from alarms (``"defect"``,
 kind ``"crack"`` or ``"break"``).
@@ -53,6 +54,16 @@ hide in the feature's site."""
 SPREAD_PRIOR = 0.2
 """Prior spread (decades of log10 peak g) of a site's signature, worth one observation: a site
 seen once or twice at similar speeds would otherwise have a spread near zero."""
+REF_SPEED = 20.0
+"""Speed (m/s) a signature is quoted at (``Site.mean``)."""
+PRIOR_SLOPE = 0.8
+"""Prior slope of log10 peak against log10 speed: impacts grow with speed, joints (measured on
+the route corpus: 0.2-0.5) less than frogs and switches (1.3-2.1)."""
+SLOPE_WEIGHT = 0.05
+"""Weight of the prior slope, in units of the spread of log10 speed squared (about two runs
+at speeds 10-30 m/s): a site seen at one speed keeps the prior slope."""
+MIN_RUNS_FOR_CHANGE = 3
+"""A change needs a signature from at least this many runs (fewer say too little)."""
 LIKE_SIGMAS = 3.0
 """A candidate's signature is like its site's when every scale's log10 peak lies within this
 many spreads of the site's mean."""
@@ -72,8 +83,10 @@ class Site:
     """One place along the line. ``chainage_m`` (m, the map's frame: the asset register's, else
     the first run's odometer), ``rail`` ("left", "right" or "" when unknown), ``kind`` (the
     asset kind, "feature" when learned, "crack"/"break" for a defect site), ``source`` (one of
-    :data:`SOURCES`). Signature: ``n`` candidates seen, per scale ``mean`` and ``m2`` (sum of
-    squared deviations) of log10 peak |detail| (g). ``runs_seen`` / ``runs_passed``: runs that
+    :data:`SOURCES`). Signature: ``n`` candidates seen and the sums of a per scale regression
+    of y = log10 peak |detail| (g) on u = log10(speed / :data:`REF_SPEED`) (``su``, ``suu``,
+    and per scale ``sy``, ``suy``, ``syy``; u = 0 where the speed is unknown), so that a frog
+    passed at 10 m/s and at 30 m/s is still one signature. ``runs_seen`` / ``runs_passed``: runs that
     had a candidate here / runs whose span covered it; ``first_run``/``last_run`` (the map's
     run counter) and ``first_time``/``last_time`` (unix s) of the sightings (-1 / NaN: never
     seen). ``was``: for a defect site, the kind it had before (restored on repair), else ""."""
@@ -83,8 +96,11 @@ class Site:
     kind: str = "feature"
     source: str = "learned"
     n: int = 0
-    mean: list[float] = field(default_factory=list)
-    m2: list[float] = field(default_factory=list)
+    su: float = 0.0
+    suu: float = 0.0
+    sy: list[float] = field(default_factory=list)
+    suy: list[float] = field(default_factory=list)
+    syy: list[float] = field(default_factory=list)
     runs_seen: int = 0
     runs_passed: int = 0
     first_run: int = -1
@@ -111,36 +127,65 @@ class Site:
         prior = 1 if self.source == "asset" else 0
         return (self.runs_seen + prior) / (self.runs_passed + prior + 1)
 
+    def _fit(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Per scale (intercept at u = 0, slope, residual sum of squares), the slope shrunk
+        towards :data:`PRIOR_SLOPE`."""
+        n = self.n
+        sy, suy, syy = (np.asarray(v, dtype=np.float64) for v in (self.sy, self.suy, self.syy))
+        ubar, ybar = self.su / n, sy / n
+        sxx = max(self.suu - n * ubar**2, 0.0)
+        sxy = suy - n * ubar * ybar
+        syy_c = np.maximum(syy - n * ybar**2, 0.0)
+        slope = (sxy + SLOPE_WEIGHT * PRIOR_SLOPE) / (sxx + SLOPE_WEIGHT)
+        intercept = ybar - slope * ubar
+        rss = np.maximum(syy_c - 2 * slope * sxy + slope**2 * sxx, 0.0)
+        return intercept, slope, rss
+
+    @property
+    def mean(self) -> list[float]:
+        """Per scale log10 peak |detail| (g) expected at :data:`REF_SPEED` (empty: none)."""
+        return [] if self.n == 0 else self._fit()[0].tolist()
+
     def spread(self) -> FloatArray:
-        """Per scale spread (decades) of the signature, with :data:`SPREAD_PRIOR` as one
-        pseudo-observation."""
-        m2 = np.asarray(self.m2, dtype=np.float64)
-        return np.sqrt((m2 + SPREAD_PRIOR**2) / (self.n + 1))
+        """Per scale spread (decades) of the signature about its fit, with
+        :data:`SPREAD_PRIOR` as one pseudo-observation."""
+        if self.n == 0:
+            return np.full(len(self.sy), SPREAD_PRIOR)
+        return np.asarray(np.sqrt((self._fit()[2] + SPREAD_PRIOR**2) / (self.n + 1)))
 
-    def add(self, peaks: FloatArray) -> None:
-        """Add one candidate's log10 peaks (Welford's update)."""
-        if self.n == 0 or len(self.mean) != peaks.size:
-            self.n, self.mean, self.m2 = 0, [0.0] * peaks.size, [0.0] * peaks.size
+    def expected(self, speed: float) -> FloatArray:
+        """Per scale log10 peak expected at ``speed`` (m/s; NaN: the reference speed)."""
+        a, b, _ = self._fit()
+        return np.asarray(a + b * _u(speed))
+
+    def add(self, peaks: FloatArray, speed: float = float("nan")) -> None:
+        """Add one candidate's log10 peaks, seen at ``speed`` (m/s, NaN unknown)."""
+        if self.n == 0 or len(self.sy) != peaks.size:
+            self.n, self.su, self.suu = 0, 0.0, 0.0
+            self.sy, self.suy, self.syy = [[0.0] * peaks.size for _ in range(3)]
+        u = _u(speed)
         self.n += 1
-        mean = np.asarray(self.mean)
-        delta = peaks - mean
-        mean = mean + delta / self.n
-        self.m2 = (np.asarray(self.m2) + delta * (peaks - mean)).tolist()
-        self.mean = mean.tolist()
+        self.su += u
+        self.suu += u * u
+        self.sy = (np.asarray(self.sy) + peaks).tolist()
+        self.suy = (np.asarray(self.suy) + u * peaks).tolist()
+        self.syy = (np.asarray(self.syy) + peaks**2).tolist()
 
-    def compare(self, peaks: FloatArray) -> str:
-        """The verdict on a candidate's log10 peaks against this site: "change" (some scale's
-        peak more than :data:`CHANGE_FACTOR` times above the mean plus one spread), "like"
-        (every scale within :data:`LIKE_SIGMAS` spreads of the mean) or "unlike". A site with
-        no signature yet (an asset never passed) is like anything."""
-        if self.n == 0 or len(self.mean) != peaks.size:
+    def compare(self, peaks: FloatArray, speed: float = float("nan")) -> str:
+        """The verdict on a candidate's log10 peaks (seen at ``speed`` m/s) against this site:
+        "change" (some scale's peak more than :data:`CHANGE_FACTOR` times above the expected
+        plus one spread, on a signature of :data:`MIN_RUNS_FOR_CHANGE` runs or more), "like"
+        (every scale within :data:`LIKE_SIGMAS` spreads of the expected) or "unlike". A site
+        with no signature yet (an asset never passed) is like anything."""
+        if self.n == 0 or len(self.sy) != peaks.size:
             return "like"
-        mean = np.asarray(self.mean)
+        want = self.expected(speed)
         spread = self.spread()
-        if np.any(peaks - (mean + spread) > math.log10(CHANGE_FACTOR)):
+        grown = np.any(peaks - (want + spread) > math.log10(CHANGE_FACTOR))
+        if grown and self.runs_seen >= MIN_RUNS_FOR_CHANGE:
             return "change"
         band = LIKE_SIGMAS * spread
-        return "like" if bool(np.all(np.abs(peaks - mean) <= band)) else "unlike"
+        return "like" if bool(np.all(np.abs(peaks - want) <= band)) else "unlike"
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -158,20 +203,27 @@ class Site:
         site = cls(**d)
         if site.source not in SOURCES or site.rail not in RAILS:
             raise ValueError(f"source {site.source!r} or rail {site.rail!r} unknown")
-        if not math.isfinite(site.chainage_m) or len(site.mean) != len(site.m2):
+        if not math.isfinite(site.chainage_m) or not len(site.sy) == len(site.suy) == len(site.syy):
             raise ValueError("bad chainage or signature")
         return site
 
 
 @dataclass(frozen=True)
 class Observation:
-    """One closed candidate of a run: position (m, corrected), rail, its log10 peaks per scale
-    and what the detector decided ("none", "crack", "break")."""
+    """One closed candidate of a run: position (m, corrected), its log10 peaks per scale, what
+    the detector decided ("none", "crack", "break"), the rail and the speed."""
 
     position_m: float
     peaks: FloatArray
     kind: str
     rail: str = ""
+    speed: float = float("nan")
+    """m/s at the candidate (NaN unknown)."""
+
+
+def _u(speed: float) -> float:
+    """log10(speed / REF_SPEED), 0 where the speed is unknown or not positive."""
+    return math.log10(speed / REF_SPEED) if math.isfinite(speed) and speed > 0.1 else 0.0
 
 
 class TrackMap:
@@ -346,7 +398,8 @@ class TrackMap:
             return None
         if s.was:
             s.kind, s.source, s.was = s.was, "asset" if s.was != "feature" else "learned", ""
-            s.n, s.mean, s.m2, s.runs_seen, s.runs_passed = 0, [], [], 0, 0
+            s.n, s.su, s.suu, s.sy, s.suy, s.syy = 0, 0.0, 0.0, [], [], []
+            s.runs_seen = s.runs_passed = 0
         else:
             self.sites.remove(s)
         return s
@@ -388,7 +441,7 @@ class TrackMap:
             if s.source == "learned" and not s.is_defect and s.n:
                 # A learned site's place is the mean of its sightings (the map's frame).
                 s.chainage_m += (o.position_m - s.chainage_m) / (s.n + 1)
-            s.add(np.asarray(o.peaks, dtype=np.float64))
+            s.add(np.asarray(o.peaks, dtype=np.float64), o.speed)
             if id(s) not in seen:
                 seen.add(id(s))
                 s.runs_seen += 1
