@@ -164,8 +164,10 @@ class Detector:
         on ``rail`` ("left", "right", "" unknown). Positions are aligned on the map's landmarks
         (events report the corrected position), ``Event.known``/``change`` are set from the
         map as it was before the run, and then the map learns every candidate of the run
-        (railfbg.detect.memory). Without a map, nothing of this runs."""
-        s = self.stream(fs, early, track_map, rail)
+        (railfbg.detect.memory). With a map, every event is judged on the whole run's alignment
+        (a stream judges each as it comes, on the alignment so far). Without a map, nothing of
+        this runs."""
+        s = DetectorStream(self, fs, early, track_map, rail, defer=True)
         return s.process(accel, speed, position) + s.flush()
 
 
@@ -187,7 +189,9 @@ def _decision_dict(d: Decision) -> dict[str, Any]:
 
 class DetectorStream:
     """The front end (resampling, input scale, cascade) and a back end: blocks in, events out;
-    identical to ``Detector.detect`` on the concatenated signal."""
+    identical to ``Detector.detect`` on the concatenated signal. With ``track_map``, one run
+    against the map (railfbg.detect.memory; ``defer`` holds the events until ``flush`` and
+    judges them on the whole run's alignment, as ``detect`` does)."""
 
     def __init__(
         self,
@@ -196,6 +200,7 @@ class DetectorStream:
         early: bool = False,
         track_map: TrackMap | None = None,
         rail: str = "",
+        defer: bool = False,
     ) -> None:
         fc = detector.features
         if not (np.isfinite(fs) and fs >= fc.fs):
@@ -210,7 +215,9 @@ class DetectorStream:
         self.memory: RunMemory | None = None
         """The run against a track map (None without one)."""
         if track_map is not None:
-            self.memory = RunMemory(track_map, fc, rail, self.backend.odometry.position)
+            self.memory = RunMemory(
+                track_map, fc, rail, self.backend.odometry.position, defer=defer
+            )
             self.backend.observer = self.memory.seen
 
     @property
@@ -267,5 +274,4 @@ class DetectorStream:
         if self.memory is None:
             return events
         events = self.memory.annotate(events)
-        self.memory.finish()
-        return events
+        return events + self.memory.finish()

@@ -43,7 +43,10 @@ def trusted(site: Site) -> bool:
 class RunMemory:
     """See the module doc. ``rail`` is the rail this detector's sensor sits over ("" unknown);
     ``odometer(t)`` the run's odometer (m) at stream time t (s), for the speed at a candidate
-    (the signatures are fitted against speed)."""
+    (the signatures are fitted against speed). ``defer``: hold every event until
+    :meth:`finish` and judge them all on the whole run's alignment (``Detector.detect``, which
+    has the whole run; a stream on the car judges each event as it comes, on the alignment so
+    far)."""
 
     def __init__(
         self,
@@ -51,6 +54,7 @@ class RunMemory:
         features: FeatureConfig,
         rail: str = "",
         odometer: Callable[[float], float] | None = None,
+        defer: bool = False,
     ) -> None:
         if features.kind != "event":
             raise ValueError("a track map needs the candidate detector (features kind 'event')")
@@ -64,6 +68,8 @@ class RunMemory:
         self._kinds: list[str] = []
         self._speeds: list[float] = []
         self._odometer = odometer
+        self._defer = defer
+        self._held: list[Event] = []
         self._by_start: dict[int, int] = {}
         self._alarms: list[tuple[float, str]] = []  # odometer m, kind
         self._span: list[float] = []
@@ -112,6 +118,9 @@ class RunMemory:
         if self._changes:
             events = sorted(events + self._changes, key=lambda e: e.t)
             self._changes = []
+        if self._defer:
+            self._held += events
+            return []
         out = []
         for e in events:
             pos = float(self.alignment.apply(e.position_m))
@@ -133,10 +142,15 @@ class RunMemory:
             out.append(dataclasses.replace(e, position_m=pos, known=known, change=change))
         return out
 
-    def finish(self, now: float | None = None) -> None:
-        """End of the run: the map learns what the run saw (module doc)."""
+    def finish(self, now: float | None = None) -> list[Event]:
+        """End of the run: the map learns what the run saw (module doc). Returns the events
+        held (``defer``), judged on the whole run's alignment, else []."""
         if self._marks.size and self._odo:
             self.alignment = align(self._odo, self._marks)
+        held: list[Event] = []
+        if self._defer:
+            self._defer, events, self._held = False, self._held, []
+            held = self.annotate(events)
         fix = self.alignment.apply
         obs = [
             Observation(float(fix(x)), p, k, self.rail, v)
@@ -148,3 +162,4 @@ class RunMemory:
             span = (float(lo), float(hi))
         alarms = [(float(fix(x)), k, self.rail) for x, k in self._alarms]
         self.map.observe(obs, span, alarms, time.time() if now is None else now)
+        return held

@@ -366,13 +366,14 @@ class TrackMap:
         return best
 
     def landmarks(self, rail: str = "") -> FloatArray:
-        """Chainages (m) of the sites a run can align on: assets, and learned sites seen on at
-        least half the runs that passed them (twice at least). Sorted."""
+        """Chainages (m) of the sites a run can align on: assets, and benign learned sites with
+        a confidence of 0.5 or more (seen on the one run that passed them, on 2 of 3, ...: not
+        the one-off candidates of plain track). Sorted."""
         out = [
             s.chainage_m
             for s in self.sites
             if not (rail and s.rail and s.rail != rail)
-            and (s.source == "asset" or (s.runs_seen >= 2 and s.confidence >= 0.5))
+            and (s.source == "asset" or (s.runs_seen >= 1 and s.confidence >= 0.5))
         ]
         return np.array(sorted(out), dtype=np.float64)
 
