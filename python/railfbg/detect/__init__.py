@@ -8,6 +8,8 @@ thresholds per speed band from ``railfbg calibrate-thresholds``), and the shippe
 (``kind="event"``): candidate events where a scale rises above its running noise level, then one
 feature vector per candidate into an RBF classifier with an output per class. Modules: corpus
 (simulated passes), training, thresholds, baselines, evaluate and report (``railfbg evaluate``).
+Track memory (:class:`TrackMap`, ``detect(..., track_map=tm)``): trackmap (the sites), align
+(odometry on landmarks), memory (one run against a map), routes (``railfbg evaluate-routes``).
 """
 
 from railfbg.detect.backend import DetectorBackend

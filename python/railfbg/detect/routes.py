@@ -359,6 +359,8 @@ def plot(result: dict[str, dict[str, dict[str, float]]], path: Any) -> None:
     import matplotlib.pyplot as plt
 
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4))
+    base = result["none"]["0"]
+    ax.axhline(base["alarms_per_1000_features"], color="grey", ls=":", label="no map")
     for name, cells in result.items():
         if name == "none":
             continue
@@ -373,13 +375,15 @@ def plot(result: dict[str, dict[str, dict[str, float]]], path: Any) -> None:
             "s--",
             label=f"{name}: cracks",
         )
-    ax.set_xlabel("history runs")
-    ax.set_ylabel("alarms per 1000 feature passes")
-    ax.set_xscale("symlog", linthresh=1)
+    ticks = sorted({int(n) for cells in result.values() for n in cells})
+    for axis in (ax, bx):
+        axis.set_xlabel("history runs")
+        axis.set_xscale("symlog", linthresh=1)
+        axis.set_xticks(ticks, [str(t) for t in ticks])
+    ax.set_ylabel("alarms per 1000 feature passes (test runs)")
     ax.legend()
-    bx.set_xlabel("history runs")
     bx.set_ylabel("recall of new defects (%)")
-    bx.set_xscale("symlog", linthresh=1)
+    bx.set_ylim(-5, 105)
     bx.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

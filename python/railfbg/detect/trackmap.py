@@ -51,7 +51,7 @@ TOLERANCE_M = 1.5
 """Default matching radius (m) after alignment: an event's position error is well under a
 metre once the odometry is aligned, and a wider radius would let a defect beside a feature
 hide in the feature's site."""
-SPREAD_PRIOR = 0.2
+SPREAD_PRIOR = 0.25
 """Prior spread (decades of log10 peak g) of a site's signature, worth one observation: a site
 seen once or twice at similar speeds would otherwise have a spread near zero."""
 REF_SPEED = 20.0
