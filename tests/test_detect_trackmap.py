@@ -279,7 +279,7 @@ def test_the_map_stays_bounded_and_keeps_defects() -> None:
     tm.observe([], (0, 500), alarms=[(250.0, "break", "")])
     tm.observe([Observation(float(k * 5), peaks, "none") for k in range(30)], (0, 150))
     assert len(tm) == 10
-    assert [s.chainage_m for s in tm.defects()] == [250.0]
+    assert [t.chainage_m for t in tm.defects()] == [250.0]
     # The sites seen twice outlive the ones seen once.
     assert sum(1 for s in tm.sites if s.chainage_m >= 1000.0) == 5
 
@@ -365,3 +365,45 @@ def test_trackmap_command_bad_files_are_one_line(
     assert f"{bad}:2: kind '' is not an asset kind" in err and "\n" not in err
     assert main(["trackmap", "show", str(bad)]) == 1
     assert "not a track map" in capsys.readouterr().err
+
+
+def test_a_stream_is_one_run_judged_as_it_goes(tmp_path: Path) -> None:
+    joints = [50.0, 130.0, 210.0, 290.0, 370.0]
+    tm = TrackMap([Site(c, "", "bolted_joint", "asset") for c in joints])
+    x, odo = line([(c, 5.0) for c in joints] + [(250.0, 60.0)], offset=2.0, scale=0.998)
+    s = rule_detector().stream(FS, track_map=tm)
+    got: list[Event] = []
+    for lo in range(0, x.size, 20):
+        got += s.process(x[lo : lo + 20], position=odo[lo : lo + 20])
+    assert all(site.runs_seen == 0 for site in tm.sites)  # nothing learned before the run ends
+    got += s.flush()
+    assert [(e.kind, e.known) for e in got] == [("crack", True)] * 3 + [("break", False)] + [
+        ("crack", True)
+    ] * 2
+    np.testing.assert_allclose(
+        [e.position_m for e in got], [*joints[:3], 250, *joints[3:]], atol=0.1
+    )
+    assert [t.chainage_m for t in tm.defects()] == [pytest.approx(250.0, abs=0.1)]
+    assert tm.runs == 1 and all(t.runs_seen == 1 for t in tm.sites if t.source == "asset")
+
+
+def test_route_judging_counts_each_alarm_where_it_falls() -> None:
+    from railfbg.detect import routes
+
+    fs, n = 1000.0, 20001
+    truth = np.linspace(0.0, 400.0, n)
+    run = routes.Run(np.zeros(n), truth, truth + 1.0, fs, ((53.0, "break"),), 20.0, 30.0, 1, 0)
+
+    def ev(pos: float, known: bool = False) -> Event:  # an event where the wheel was at pos
+        return Event(pos / 20.0, pos + 1.0, "break", 0.9, known=known)
+
+    tally = routes.Tally()
+    events = [ev(53.5), ev(12.6), ev(37.5, known=True), ev(100.0)]
+    routes.judge(run, events, {}, 0, tally)
+    n_features = len(routes.FEATURES)
+    assert (tally.feature_passes, tally.feature_alarms, tally.plain_alarms) == (n_features, 1, 1)
+    assert tally.new["break"] == [1, 1] and tally.known_defects == 0
+    assert tally.plain_m == pytest.approx(400.0 - 2 * 2.0 - n_features * 2 * 3.0)
+    row = tally.row()
+    assert row["alarms_per_1000_features"] == pytest.approx(1000.0 / n_features)
+    assert row["break_recall_new"] == 1.0 and np.isnan(row["crack_recall_new"])
