@@ -6,7 +6,7 @@ frogs, two switches), run ``history + tests`` times at random speeds (8-30 m/s),
 empty cars, white-noise SNRs (100, 30, 10) and odometer errors (offset +-3 m, scale +-0.3 %,
 applied to the positions passed to the detector). The first ``history`` runs hold no defect; the
 test runs that follow hold defects that appear one run and stay (cut rails, cracks), some
-3-4 m from a joint or frog.
+3-4 m from a joint or frog and one break at a joint (0.2 m past its gap).
 
 :func:`evaluate_routes` replays, for each number of history runs N (0, 1, 2, 4, 8) and each way
 of starting the map, the first N history runs and then every test run, and judges the test
@@ -54,6 +54,7 @@ DEFECTS: tuple[tuple[int, float, str], ...] = (
     (0, 141.0, "crack"),  # 3.5 m past the frog at 137.5
     (1, 241.0, "break"),  # 3.5 m past the joint at 237.5
     (1, 116.0, "crack"),  # 3.5 m past the joint at 112.5
+    (1, 187.7, "break"),  # at the joint at 187.5: the rail breaks beside its gap
     (2, 304.0, "break"),  # near nothing
     (2, 266.0, "break"),  # 3.5 m past the joint at 262.5
     (2, 378.0, "crack"),
