@@ -66,10 +66,10 @@ MIN_RUNS_FOR_CHANGE = 3
 """A change needs a signature from at least this many runs (fewer say too little)."""
 LIKE_SIGMAS = 3.0
 """A candidate's signature is like its site's when every scale's log10 peak lies within this
-many spreads of the site's mean."""
+many spreads of the site's fit at the candidate's speed."""
 CHANGE_FACTOR = 2.0
-"""A known site's peak that grows by more than this factor beyond one spread above its mean is
-a change (checked before the like band: a site with a wide spread calls a change sooner)."""
+"""A known site's peak that grows by more than this factor beyond one spread above its fit is a
+change (checked before the like band: a site with a wide spread calls a change sooner)."""
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -109,7 +109,8 @@ class Site:
     last_time: float = float("nan")
     was: str = ""
     marked_known: bool = False
-    """Marked a known feature (or a false alarm) by a person: known whatever its record."""
+    """Marked a known feature (or a false alarm) by a person: known even when its signature is
+    unlike (another speed, another car), never when it changes."""
 
     @property
     def is_defect(self) -> bool:
