@@ -8,6 +8,8 @@ thresholds per speed band from ``railfbg calibrate-thresholds``), and the shippe
 (``kind="event"``): candidate events where a scale rises above its running noise level, then one
 feature vector per candidate into an RBF classifier with an output per class. Modules: corpus
 (simulated passes), training, thresholds, baselines, evaluate and report (``railfbg evaluate``).
+Track memory (:class:`TrackMap`, ``detect(..., track_map=tm)``): trackmap (the sites), align
+(odometry on landmarks), memory (one run against a map), routes (``railfbg evaluate-routes``).
 """
 
 from railfbg.detect.backend import DetectorBackend
@@ -16,6 +18,7 @@ from railfbg.detect.detector import Detector, DetectorStream
 from railfbg.detect.events import Event, EventRule, EventTracker
 from railfbg.detect.features import FeatureStream, features
 from railfbg.detect.rbf import ModelFileError, RBFNetwork, nearest_widths
+from railfbg.detect.trackmap import Site, TrackMap, TrackMapError
 
 __all__ = [
     "Detector",
@@ -28,6 +31,9 @@ __all__ = [
     "FeatureStream",
     "ModelFileError",
     "RBFNetwork",
+    "Site",
+    "TrackMap",
+    "TrackMapError",
     "features",
     "nearest_widths",
 ]
