@@ -38,6 +38,7 @@ DETECT_OFFLINE = {
     "railfbg.detect.corpus",
     "railfbg.detect.dataset",
     "railfbg.detect.commands",
+    "railfbg.detect.routes",  # the route corpus for track-memory evaluation
 }
 
 CAR_ENTRY_POINTS = (

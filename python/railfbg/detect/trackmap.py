@@ -40,6 +40,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from railfbg.errors import RailfbgError
+
 FORMAT = "railfbg.trackmap"
 VERSION = 1
 SOURCES = ("asset", "learned", "defect")
@@ -74,7 +76,7 @@ change (checked before the like band: a site with a wide spread calls a change s
 FloatArray = npt.NDArray[np.float64]
 
 
-class TrackMapError(ValueError):
+class TrackMapError(RailfbgError, ValueError):
     """A track map or asset file that cannot be read: one line naming the file (and line)."""
 
 

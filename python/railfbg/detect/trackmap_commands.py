@@ -65,8 +65,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _load(path: Path) -> Any:
-    from railfbg.cli import CommandError
     from railfbg.detect.trackmap import TrackMap, TrackMapError
+    from railfbg.errors import CommandError
 
     try:
         return TrackMap.load(path)
@@ -75,8 +75,8 @@ def _load(path: Path) -> Any:
 
 
 def _import(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError, UsageError
     from railfbg.detect.trackmap import TrackMap, TrackMapError
+    from railfbg.errors import CommandError, UsageError
 
     kwargs = {} if args.max_sites is None else {"max_sites": args.max_sites}
     try:
@@ -128,7 +128,7 @@ def _show(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
+    from railfbg.errors import CommandError
 
     tm = _load(args.map)
     fmt = args.format or ("json" if args.output and args.output.suffix == ".json" else "csv")
@@ -185,7 +185,7 @@ def _diff(args: argparse.Namespace) -> int:
 
 
 def _mark(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError
+    from railfbg.errors import CommandError
 
     tm = _load(args.map)
     if args.what == "known":
@@ -202,10 +202,10 @@ def _mark(args: argparse.Namespace) -> int:
 
 
 def _evaluate_routes(args: argparse.Namespace) -> int:
-    from railfbg.cli import CommandError, UsageError
     from railfbg.detect import routes
     from railfbg.detect.detector import Detector
     from railfbg.detect.rbf import ModelFileError
+    from railfbg.errors import CommandError, UsageError
     from railfbg.progress import bar
 
     if args.history < 0 or args.tests < 1 or args.lines < 1:
