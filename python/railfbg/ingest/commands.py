@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -57,17 +58,25 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def _info(args: argparse.Namespace) -> int:
     from railfbg.errors import CommandError
     from railfbg.ingest import CaptureReader, FrameError
+    from railfbg.progress import bar
 
     try:
         reader = CaptureReader(args.capture)
+        # Progress in MB of sample data read against the file's size (frame headers aside).
+        total_mb = max(int(os.path.getsize(args.capture) / 1e6), 1)
+        show = bar(total_mb, "MB")
+        read = 0
         first = last = None
         for blk in reader:
+            read += blk.counts.nbytes
+            show(min(int(read / 1e6), total_mb))
             if first is None and len(blk.frames):
                 first = int(blk.frames.timestamp_ns[0])
             if len(blk.frames):
                 last = int(blk.frames.timestamp_ns[-1])
     except (OSError, FrameError) as exc:
         raise CommandError(str(exc)) from None
+    show(total_mb)
     info: dict[str, Any] = {
         "path": str(args.capture),
         "created_ns": reader.created_ns,
