@@ -157,7 +157,7 @@ def write(
         "## By SNR (held out, pooled)",
         "",
         HEAD.format(what="SNR", extra=""),
-        "| --- |" * 7,
+        "|" + " --- |" * 7,
     ]
     for snr, outs in by_snr(white(pooled)).items():
         lines.append(_row(_snr(snr), outs))
