@@ -151,7 +151,8 @@ def test_list_is_newest_detection_first_with_site_state(db: Path, serve: Any) ->
     # a0001 and a0005 are one site seen by two vehicles: confirmed; a0009 is alone.
     by_id = {a["id"]: a for a in doc["alerts"]}
     assert by_id["a0001"]["confirmed"] and by_id["a0005"]["confirmed"]
-    assert by_id["a0001"]["site_id"] == by_id["a0005"]["site_id"] == "a0001"
+    assert by_id["a0001"]["site_id"] == by_id["a0005"]["site_id"] == "f1/car-0002/a0001"
+    assert by_id["a0001"]["key"] == "f1/car-0002/a0001"
     assert not by_id["a0009"]["confirmed"] and by_id["a0009"]["label"] is None
 
 
@@ -252,8 +253,10 @@ def test_alert_detail_has_metadata_and_the_four_aligned_scales(db: Path, serve: 
     _, c = serve()
     doc = c.get("/api/alerts/" + quote(odd, safe=""))
     assert doc["id"] == odd and doc["kind"] == "break" and doc["vehicle"] == "car-0001"
+    assert doc["key"] == "f1/car-0001/" + odd
+    assert c.get("/api/alerts/f1/car-0001/" + quote(odd, safe="")) == doc
     assert doc["alert"]["schema"] == "railfbg.alert" and "samples" not in doc["alert"]["excerpt"]
-    assert doc["site"]["site_id"] == odd and doc["site"]["vehicles"] == 2
+    assert doc["site"]["site_id"] == "f1/car-0001/" + odd and doc["site"]["vehicles"] == 2
     sig = doc["signal"]
     assert sig["n"] == 512 and sig["fs_hz"] == 1000.0
     assert sig["event_s"] == pytest.approx(0.256)
@@ -295,7 +298,7 @@ def test_sites_match_the_alerts_grouping(db: Path, serve: Any) -> None:
         )
         assert got["alert_ids"] == w.alert_ids
         first = min((a for a in alerts if a.id in w.alert_ids), key=lambda a: a.detected_ns)
-        assert got["site_id"] == first.id
+        assert got["site_id"] == f"{first.fleet}/{first.vehicle}/{first.id}"
     assert [s["vehicles"] for s in doc["sites"]] == [1, 2, 3, 1, 2]
     assert [s["odometer_m"] for s in c.get("/api/sites?confirmed=true")["sites"]] == [
         pytest.approx(x, abs=1.5) for x in (3810.4, 5230.0, 9902.1)
@@ -309,9 +312,10 @@ def test_marking_is_stored_follows_the_site_and_survives_a_restart(db: Path, ser
     insert(db, [make_alert(1), make_alert(2, vehicle="car-0002", odometer_m=1002.0)])
     srv, c = serve()
     got, lab = c.mark("a0001", "inspected")
-    assert got == 201 and lab["status"] == "inspected" and lab["alert_ids"] == ["a0001", "a0002"]
+    assert got == 201 and lab["status"] == "inspected"
+    assert lab["alert_ids"] == ["f1/car-0001/a0001", "f1/car-0002/a0002"]
     got, lab = c.mark("a0002", "confirmed_defect")  # by any member's id: the same site
-    assert got == 201 and lab["site_id"] == "a0001"
+    assert got == 201 and lab["site_id"] == "f1/car-0001/a0001"
     # A later pass joins the site: it carries the site's mark.
     insert(db, [make_alert(3, vehicle="car-0003", odometer_m=1001.0)])
     (site,) = c.get("/api/sites")["sites"]
@@ -483,12 +487,14 @@ def test_page_static_files_openapi_and_headers(db: Path, serve: Any) -> None:
     spec = c.get("/api/openapi.json")
     assert spec["openapi"].startswith("3.1")
     paths = set(spec["paths"])
-    assert {"/api/alerts", "/api/alerts/{id}", "/api/sites", "/api/sites/{site_id}/label"} <= paths
+    assert {"/api/alerts", "/api/alerts/{id}", "/api/alerts/{fleet}/{vehicle}/{id}"} <= paths
+    assert {"/api/sites", "/api/sites/{site_id}/label"} <= paths
     assert {"/api/labels/export", "/api/events", "/api/health"} <= paths
     # Every documented GET path answers (with a real id where it takes one).
     for p in paths:
         if "get" in spec["paths"][p] and p != "/api/events":
-            st, _, _ = c.request("GET", p.replace("{id}", "a0001").replace("{site_id}", "a0001"))
+            path = p.replace("{fleet}", "f1").replace("{vehicle}", "car-0001")
+            st, _, _ = c.request("GET", path.replace("{id}", "a0001").replace("{site_id}", "a0001"))
             assert st == 200, p
     params = {q["name"] for q in spec["paths"]["/api/alerts"]["get"]["parameters"]}
     assert {"kind", "vehicle", "since_ns", "until_ns", "confirmed", "label", "limit"} <= params

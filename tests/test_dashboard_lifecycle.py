@@ -99,14 +99,15 @@ def test_both_arrival_orders_give_the_same_rows_and_sites(servers: Any) -> None:
     assert lifecycle(a) == lifecycle(b)
     got, sites = lifecycle(a)
     assert got == [
-        ("c1", "final", "e1", None, "c1"),
+        ("c1", "final", "e1", None, "f1/car-1/c1"),
         ("e1", "early", None, "c1", None),  # superseded: no site of its own
         ("e2", "early", None, "w2", None),
-        ("o1", "final", None, None, "c1"),
+        ("o1", "final", None, None, "f1/car-1/c1"),
         ("w2", "withdrawn", "e2", None, None),
     ]
     # The withdrawn pair at 3000 m is no site; the crack replaced the early break at 1000 m.
-    assert sites == [("c1", ["c1", "o1"], "break")]
+    assert sites == [("f1/car-1/c1", ["c1", "o1"], "break")]
+    assert rows(a)["e1"]["revised_by_key"] == "f1/car-1/c1"
 
 
 def test_stage_and_current_filters(servers: Any) -> None:
@@ -157,9 +158,10 @@ def test_a_mark_put_through_an_early_alert_follows_its_conclusion(servers: Any) 
         assert r.status == 201
     s.insert(FINAL)
     (site,) = s.get("/api/sites")["sites"]
-    assert site["site_id"] == "c1" and site["label"]["status"] == "inspected"
-    # The old site id (the early alert's) still finds the site.
-    assert s.get(f"/api/sites/{quote('e1')}")["site_id"] == "c1"
+    assert site["site_id"] == "f1/car-1/c1" and site["label"]["status"] == "inspected"
+    # The old site id (the early alert's) still finds the site, by ref or by bare id.
+    assert s.get(f"/api/sites/{quote('f1/car-1/e1', safe='')}")["site_id"] == "f1/car-1/c1"
+    assert s.get(f"/api/sites/{quote('e1')}")["site_id"] == "f1/car-1/c1"
 
 
 def test_a_version_1_file_the_collector_has_not_migrated(tmp_path: Path) -> None:

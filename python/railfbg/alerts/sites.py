@@ -27,32 +27,34 @@ import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
+from railfbg.alerts.identity import AlertKey
 from railfbg.alerts.schema import Alert
 
 EARTH_RADIUS_M = 6_371_008.8
 
 
-def conclusions(alerts: Iterable[Alert]) -> dict[str, str]:
-    """Map the id of each of ``alerts`` that another of them concludes to that one's id.
+def conclusions(alerts: Iterable[Alert]) -> dict[AlertKey, AlertKey]:
+    """Map the key of each of ``alerts`` that another of them concludes to that one's key.
 
     A conclusion counts only for an alert of its own fleet and vehicle (one car cannot withdraw
-    another's alert). Should a sender ever conclude one alert twice, the earliest conclusion
-    (by detection time, then id) is the one, so the answer does not depend on arrival order.
-    This is the store's ``revised_by`` (:meth:`~railfbg.alerts.store.AlertStore.history`).
+    another's alert), so both keys share fleet and vehicle. Should a sender ever conclude one
+    alert twice, the earliest conclusion (by detection time, then id) is the one, so the answer
+    does not depend on arrival order. This is the store's ``revised_by``
+    (:meth:`~railfbg.alerts.store.AlertStore.history`), which gives the concluding id.
     """
     items = list(alerts)
-    present = {(a.fleet, a.vehicle, a.id) for a in items}
-    best: dict[tuple[str, str, str], Alert] = {}
+    present = {AlertKey.of(a) for a in items}
+    best: dict[AlertKey, Alert] = {}
     for a in items:
         if a.revises is None:
             continue
-        k = (a.fleet, a.vehicle, a.revises)
+        k = AlertKey(a.fleet, a.vehicle, a.revises)
         if k not in present:
             continue
         held = best.get(k)
         if held is None or (a.detected_ns, a.id) < (held.detected_ns, held.id):
             best[k] = a
-    return {revised: a.id for (_, _, revised), a in best.items()}
+    return {revised: AlertKey.of(a) for revised, a in best.items()}
 
 
 def standing(alerts: Sequence[Alert]) -> list[Alert]:
@@ -99,6 +101,9 @@ class Site:
     first_ns: int
     last_ns: int
     alert_ids: list[str] = field(default_factory=list, repr=False)
+    # The same alerts as ``fleet/vehicle/id`` (railfbg.alerts.identity): ids alone are per car,
+    # so two cars' alerts in one site may share an id.
+    alert_keys: list[str] = field(default_factory=list, repr=False)
 
 
 @dataclass
@@ -151,7 +156,7 @@ def group_sites(
         odo, lat, _ = acc.centre()
         return math.floor(odo / radius_m), None if lat is None else math.floor(lat / band_deg)
 
-    for a in sorted(alerts, key=lambda x: (x.detected_ns, x.id)):
+    for a in sorted(alerts, key=lambda x: (x.detected_ns, x.id, x.fleet, x.vehicle)):
         cell = math.floor(a.position.odometer_m / radius_m)
         geo = a.position.lat_deg is not None and a.position.lon_deg is not None
         candidates: set[int] = set()
@@ -213,6 +218,7 @@ def group_sites(
                 first_ns=min(a.detected_ns for a in acc.members),
                 last_ns=max(a.detected_ns for a in acc.members),
                 alert_ids=sorted(a.id for a in acc.members),
+                alert_keys=sorted(AlertKey.of(a).ref for a in acc.members),
             )
         )
     sites.sort(key=lambda s: (s.fleet, s.odometer_m))

@@ -3,7 +3,11 @@
 Every query parameter is checked here against a fixed list; a bad one raises :class:`ApiError`
 (status 400) naming the parameter and what it accepts, an unknown id raises 404. Nothing from a
 request reaches SQL: lists are filtered in memory from the :class:`~railfbg.dashboard.view.Snapshot`
-and the one lookup by id is a bound parameter.
+and the one lookup by key is bound parameters.
+
+Alerts and sites are named by the ``fleet/vehicle/id`` ref (railfbg.alerts.identity). A bare id
+is still accepted where it names one alert; when two cars sent that id it is refused with 409
+listing the refs to use instead (:func:`resolve`).
 """
 
 from __future__ import annotations
@@ -194,10 +198,15 @@ class AlertQuery:
 def alert_summary(
     r: AlertRow, site: SiteView | None, revised_by: str | None = None
 ) -> dict[str, Any]:
-    """An alert as the list shows it: its columns (``stage`` and ``revises`` among them), the
-    id of the alert concluding it (``revised_by``), its site's id, confirmation and label."""
+    """An alert as the list shows it: its ``key`` (``fleet/vehicle/id``), its columns (``stage``
+    and ``revises`` among them), the alert concluding it (``revised_by``, the argument, is its
+    ref; the document gives its id as ``revised_by`` and its ref as ``revised_by_key``), its
+    site's id, confirmation and label."""
     d = dict(vars(r))  # flat dataclass: a copy of its fields, without asdict's deep copy
-    d["revised_by"] = revised_by
+    d["key"] = r.ref
+    # The same car's: the ref's id is what follows fleet/vehicle/ (railfbg.alerts.identity).
+    d["revised_by"] = None if revised_by is None else revised_by.split("/", 2)[2]
+    d["revised_by_key"] = revised_by
     d["site_id"] = None if site is None else site.site_id
     d["confirmed"] = site is not None and site.site.confirmed
     d["label"] = None if site is None or site.label is None else site.label.status
@@ -212,7 +221,7 @@ def list_alerts(snap: Snapshot, params: Mapping[str, list[str]]) -> dict[str, An
     else:
         page, matched = [], 0
         for r in snap.newest:
-            if q.matches(r, snap.site_of.get(r.id), snap.revised_by.get(r.id)):
+            if q.matches(r, snap.site_of.get(r.ref), snap.revised_by.get(r.ref)):
                 matched += 1
                 if len(page) < q.limit:
                     page.append(r)
@@ -221,7 +230,7 @@ def list_alerts(snap: Snapshot, params: Mapping[str, list[str]]) -> dict[str, An
         "total": len(snap.rows),
         "matched": matched,
         "alerts": [
-            alert_summary(r, snap.site_of.get(r.id), snap.revised_by.get(r.id)) for r in page
+            alert_summary(r, snap.site_of.get(r.ref), snap.revised_by.get(r.ref)) for r in page
         ],
         "vehicles": snap.vehicles,
     }
@@ -256,14 +265,41 @@ def get_site(snap: Snapshot, site_id: str) -> dict[str, Any]:
     v = _site(snap, site_id)
     d = v.to_dict()
     d["alerts_detail"] = [
-        alert_summary(snap.by_id[i], v, snap.revised_by.get(i))
-        for i in v.site.alert_ids
-        if i in snap.by_id
+        alert_summary(snap.by_key[k], v, snap.revised_by.get(k))
+        for k in v.site.alert_keys
+        if k in snap.by_key
     ]
     return d
 
 
+def resolve(snap: Snapshot, ident: str) -> AlertRow:
+    """The alert named by ``ident``: its ``fleet/vehicle/id`` ref, or a bare id only one car
+    sent. ApiError 404 (no such alert) or 409 (several cars sent that id: use a ref)."""
+    row = snap.by_key.get(ident)
+    if row is not None:
+        return row
+    rows = snap.by_id.get(ident, [])
+    if not rows:
+        raise ApiError(404, f"no alert {ident!r}")
+    if len(rows) > 1:
+        refs = ", ".join(r.ref for r in rows)
+        raise ApiError(
+            409,
+            f"alert id {ident!r} was sent by {len(rows)} vehicles ({refs}): "
+            "name one as fleet/vehicle/id",
+        )
+    return rows[0]
+
+
 def _site(snap: Snapshot, site_id: str) -> SiteView:
+    # A site is named by one of its alerts (its first one's ref is its site_id); a bare id,
+    # from links and labels made before per-car keys, works while only one car sent it.
+    try:
+        site_id = resolve(snap, site_id).ref
+    except ApiError as exc:
+        if exc.status != 404:
+            raise
+        raise ApiError(404, f"no site {site_id!r}") from None
     v = snap.site_by_id.get(site_id)
     if v is None:
         # A label's anchor may since have become a later member of a site: find that site.
@@ -276,24 +312,27 @@ def _site(snap: Snapshot, site_id: str) -> SiteView:
     return v
 
 
-def get_alert(view: FleetView, alert_id: str) -> dict[str, Any]:
-    """``GET /api/alerts/{id}``: the stored alert in full, its site and the plot data."""
+def get_alert(view: FleetView, ident: str) -> dict[str, Any]:
+    """``GET /api/alerts/{fleet}/{vehicle}/{id}`` (or ``/api/alerts/{id}`` when one car sent
+    that id, see :func:`resolve`): the stored alert in full, its site and the plot data."""
     from railfbg.dashboard.signal import signal_of
 
-    found = view.alert(alert_id)
-    if found is None:
-        raise ApiError(404, f"no alert {alert_id!r}")
-    row, alert = found
     snap = view.snapshot()
-    site = snap.site_of.get(alert_id)
-    d = alert_summary(row, site, snap.revised_by.get(alert_id))
+    key = resolve(snap, ident).key
+    found = view.alert(key)
+    if found is None:
+        raise ApiError(404, f"no alert {key.ref!r}")
+    row, alert = found
+    site = snap.site_of.get(row.ref)
+    d = alert_summary(row, site, snap.revised_by.get(row.ref))
     # What this alert concludes and what concludes it, as the list shows them (None if absent).
-    for name, other_id in (("revises_alert", row.revises), ("revised_by_alert", d["revised_by"])):
-        other = snap.by_id.get(other_id) if other_id is not None else None
+    revises = None if row.revises is None else f"{row.fleet}/{row.vehicle}/{row.revises}"
+    for name, other_ref in (("revises_alert", revises), ("revised_by_alert", d["revised_by_key"])):
+        other = snap.by_key.get(other_ref) if other_ref is not None else None
         d[name] = (
             None
             if other is None
-            else alert_summary(other, snap.site_of.get(other.id), snap.revised_by.get(other.id))
+            else alert_summary(other, snap.site_of.get(other.ref), snap.revised_by.get(other.ref))
         )
     d["alert"] = alert.to_dict()
     d["alert"]["excerpt"].pop("samples", None)  # they are in "signal", once
@@ -325,7 +364,7 @@ def post_label(view: FleetView, site_id: str, body: bytes) -> dict[str, Any]:
         odometer_m=s.odometer_m,
         lat_deg=s.lat_deg,
         lon_deg=s.lon_deg,
-        alert_ids=list(s.alert_ids),
+        alert_ids=list(s.alert_keys),
         status=status,
         note=note,
         by=by,
@@ -374,8 +413,8 @@ def export_rows(snap: Snapshot) -> list[dict[str, Any]]:
         if v.label is None:
             continue
         rows = sorted(
-            (snap.by_id[i] for i in v.site.alert_ids if i in snap.by_id),
-            key=lambda r: (r.detected_ns, r.id),
+            (snap.by_key[k] for k in v.site.alert_keys if k in snap.by_key),
+            key=lambda r: (r.detected_ns, r.id, r.vehicle),
         )
         for r in rows:
             out.append(

@@ -7,8 +7,10 @@ latest label.
 
 A site has no stored identity: :func:`railfbg.alerts.sites.group_sites` recomputes sites from the
 alerts, and a site's centre moves as alerts join it. A label is therefore anchored to the site's
-*first alert* (its ``site_id``) and also keeps a snapshot of the site's alert ids and position at
-labelling time. A label applies to whichever current site holds its anchor alert, so it follows
+*first alert* (its ``site_id``, the alert's ``fleet/vehicle/id`` ref) and also keeps a snapshot of
+the site's alert refs and position at labelling time. Labels written before alerts were keyed per
+car hold bare ids there; the dashboard reads such an anchor as the one alert of the label's fleet
+with that id (railfbg.dashboard.view). A label applies to whichever current site holds its anchor alert, so it follows
 the site as later alerts join it.
 """
 
@@ -49,7 +51,7 @@ CREATE INDEX IF NOT EXISTS site_labels_site ON site_labels (site_id, n);
 
 @dataclass(frozen=True)
 class Label:
-    """One decision about a site. ``labelled_ns`` is UTC ns; ``alert_ids`` the site's alerts then."""
+    """One decision about a site. ``labelled_ns`` is UTC ns; ``alert_ids`` the site's alert refs then."""
 
     n: int
     site_id: str

@@ -43,7 +43,11 @@ _ALERT_SUMMARY: dict[str, Any] = {
     "description": "An alert without its excerpt, with its site's id, confirmation and label.",
     "properties": {
         "seq": {"type": "integer", "description": "insertion number in the store (rowid)"},
-        "id": {"type": "string"},
+        "key": {
+            "type": "string",
+            "description": "fleet/vehicle/id: the alert's identity (ids are per vehicle)",
+        },
+        "id": {"type": "string", "description": "the vehicle's id for it"},
         "fleet": {"type": "string"},
         "vehicle": {"type": "string"},
         "side": {"type": "string", "enum": list(SIDES)},
@@ -63,6 +67,10 @@ _ALERT_SUMMARY: dict[str, Any] = {
             "description": "id of the alert concluding this one (a concluded early alert is "
             "superseded by it)",
         },
+        "revised_by_key": {
+            "type": ["string", "null"],
+            "description": "fleet/vehicle/id of the alert concluding this one",
+        },
         "score": _NUM,
         "detected_ns": {**_NS, "description": "detection time, UTC ns"},
         "received_ns": {**_NS, "description": "when the collector stored it, UTC ns"},
@@ -74,7 +82,8 @@ _ALERT_SUMMARY: dict[str, Any] = {
         "threshold_version": {"type": "string"},
         "site_id": {
             "type": ["string", "null"],
-            "description": "null for an alert that does not stand (concluded or withdrawn)",
+            "description": "fleet/vehicle/id of its site's first alert; null for an alert "
+            "that does not stand (concluded or withdrawn)",
         },
         "confirmed": {"type": "boolean", "description": "its site was seen by >= 2 vehicles"},
         "label": {"type": ["string", "null"], "enum": [*STATUSES, None]},
@@ -94,7 +103,11 @@ _LABEL: dict[str, Any] = {
         "note": {"type": "string"},
         "by": {"type": "string"},
         "labelled_ns": _NS,
-        "alert_ids": {"type": "array", "items": {"type": "string"}},
+        "alert_ids": {
+            "type": "array",
+            "items": {"type": "string"},
+            "description": "the site's alerts then, as fleet/vehicle/id (bare ids in old labels)",
+        },
     },
 }
 
@@ -106,7 +119,10 @@ _SITE: dict[str, Any] = {
         "withdrawal and its early alert add nothing, an early alert not yet concluded counts."
     ),
     "properties": {
-        "site_id": {"type": "string", "description": "id of the site's earliest alert"},
+        "site_id": {
+            "type": "string",
+            "description": "fleet/vehicle/id of the site's earliest alert",
+        },
         "fleet": {"type": "string"},
         "odometer_m": _NUM,
         "lat_deg": _NULLNUM,
@@ -121,6 +137,11 @@ _SITE: dict[str, Any] = {
         "first_ns": _NS,
         "last_ns": _NS,
         "alert_ids": {"type": "array", "items": {"type": "string"}},
+        "alert_keys": {
+            "type": "array",
+            "items": {"type": "string"},
+            "description": "the same alerts as fleet/vehicle/id (two vehicles may share an id)",
+        },
         "label": {"oneOf": [{"$ref": "#/components/schemas/Label"}, {"type": "null"}]},
     },
 }
@@ -312,11 +333,26 @@ def openapi_document() -> dict[str, Any]:
                     "responses": {"200": _ok("AlertList", "alerts"), "400": _ERR},
                 }
             },
-            "/api/alerts/{id}": {
+            "/api/alerts/{fleet}/{vehicle}/{id}": {
                 "get": {
                     "summary": "One alert: metadata, site and plot data",
-                    "parameters": [_p("id", "alert id")],
+                    "parameters": [
+                        _p("fleet", "fleet"),
+                        _p("vehicle", "vehicle that sent it"),
+                        _p("id", "the vehicle's alert id"),
+                    ],
                     "responses": {"200": _ok("AlertDetail", "the alert"), "404": _ERR},
+                }
+            },
+            "/api/alerts/{id}": {
+                "get": {
+                    "summary": "One alert by bare id, when only one car sent that id",
+                    "parameters": [_p("id", "alert id, or fleet/vehicle/id encoded")],
+                    "responses": {
+                        "200": _ok("AlertDetail", "the alert"),
+                        "404": _ERR,
+                        "409": _ERR,
+                    },
                 }
             },
             "/api/sites": {
@@ -335,7 +371,9 @@ def openapi_document() -> dict[str, Any]:
             "/api/sites/{site_id}": {
                 "get": {
                     "summary": "One site with its alerts",
-                    "parameters": [_p("site_id", "site id")],
+                    "parameters": [
+                        _p("site_id", "site id: fleet/vehicle/id of its first alert, / as %2F")
+                    ],
                     "responses": {"200": _ok("Site", "the site"), "404": _ERR},
                 }
             },
@@ -348,7 +386,9 @@ def openapi_document() -> dict[str, Any]:
                         "latest."
                     ),
                     "security": [{"bearer": []}, {"basic": []}, {}],
-                    "parameters": [_p("site_id", "site id")],
+                    "parameters": [
+                        _p("site_id", "site id: fleet/vehicle/id of its first alert, / as %2F")
+                    ],
                     "requestBody": {
                         "required": True,
                         "content": {

@@ -346,7 +346,12 @@ class _Handler(BaseHTTPRequestHandler):
         post: _Route | None = None
         args: list[str] = []
         n = len(segs)
-        if (n == 1 and segs[0] in _PAGES) or (n == 2 and segs[0] == "alerts"):
+        if n >= 5 and segs[0] == "api" and segs[1] in ("alerts", "sites"):
+            # /api/alerts/{fleet}/{vehicle}/{id}[...]: the key's three parts as one argument,
+            # the same ref an encoded single segment (fleet%2Fvehicle%2Fid) gives.
+            segs = [segs[0], segs[1], "/".join(segs[2:5]), *segs[5:]]
+            n = len(segs)
+        if (n == 1 and segs[0] in _PAGES) or (n in (2, 4) and segs[0] == "alerts"):
             get = _Handler.page
         elif n == 2 and segs[0] == "static":
             get, args = _Handler.static_file, [segs[1]]

@@ -12,6 +12,11 @@ Early alerts and their conclusions (docs/alerts.md): every alert is a row of the
 ``stage``, ``revises`` and ``revised_by`` (found from the rows, so it is the same whichever of a
 pair was stored first); sites hold only the alerts that stand, as the alerts part's own rule
 says, and a label anchored to an early alert follows it to the alert that concluded it.
+
+Identity (docs/alerts.md): an alert is its (fleet, vehicle, id), not its id, since two cars may
+send the same id. The snapshot keys everything by the ``fleet/vehicle/id`` ref
+(:class:`~railfbg.alerts.identity.AlertKey`); ``by_id`` lists the alerts sharing each bare id, for
+the old id-only routes.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from railfbg.alerts.identity import AlertKey
 from railfbg.alerts.schema import Alert, Excerpt, Position, alert_from_dict
 from railfbg.alerts.sites import Site, conclusions, group_sites
 from railfbg.dashboard.labels import Label, LabelStore
@@ -59,6 +65,16 @@ class AlertRow:
     stage: str = "final"
     revises: str | None = None
 
+    @property
+    def key(self) -> AlertKey:
+        """Its identity: (fleet, vehicle, id)."""
+        return AlertKey(self.fleet, self.vehicle, self.id)
+
+    @property
+    def ref(self) -> str:
+        """Its identity as ``fleet/vehicle/id``."""
+        return f"{self.fleet}/{self.vehicle}/{self.id}"
+
     def light_alert(self) -> Alert:
         """An :class:`Alert` with an empty excerpt, enough for site grouping."""
         return Alert(
@@ -83,7 +99,8 @@ class AlertRow:
 class SiteView:
     """A site as the dashboard shows it: the grouped :class:`Site`, its id, vehicles, label.
 
-    ``site_id`` is the id of the site's earliest alert (see :mod:`railfbg.dashboard.labels`).
+    ``site_id`` is the ``fleet/vehicle/id`` ref of the site's earliest alert (see
+    :mod:`railfbg.dashboard.labels`).
     """
 
     site_id: str
@@ -110,6 +127,7 @@ class SiteView:
             "first_ns": s.first_ns,
             "last_ns": s.last_ns,
             "alert_ids": s.alert_ids,
+            "alert_keys": s.alert_keys,
             "label": None if self.label is None else self.label.to_dict(),
         }
 
@@ -121,12 +139,13 @@ class Snapshot:
     rows: list[AlertRow] = field(default_factory=list)  # by seq, oldest first
     lights: list[Alert] = field(default_factory=list)  # rows[i].light_alert(), kept for reuse
     newest: list[AlertRow] = field(default_factory=list)  # by detection, newest first
-    by_id: dict[str, AlertRow] = field(default_factory=dict)
+    by_key: dict[str, AlertRow] = field(default_factory=dict)  # alert ref -> its row
+    by_id: dict[str, list[AlertRow]] = field(default_factory=dict)  # bare id -> rows, by seq
     sites: list[SiteView] = field(default_factory=list)  # by fleet, then odometer
-    site_of: dict[str, SiteView] = field(default_factory=dict)  # alert id -> its site
-    site_by_id: dict[str, SiteView] = field(default_factory=dict)
+    site_of: dict[str, SiteView] = field(default_factory=dict)  # alert ref -> its site
+    site_by_id: dict[str, SiteView] = field(default_factory=dict)  # site_id (a ref) -> site
     vehicles: list[str] = field(default_factory=list)  # every vehicle with an alert, sorted
-    revised_by: dict[str, str] = field(default_factory=dict)  # alert id -> id concluding it
+    revised_by: dict[str, str] = field(default_factory=dict)  # alert ref -> ref concluding it
     seq: int = 0  # newest alert rowid included
     label_n: int = 0  # newest label included
 
@@ -227,38 +246,53 @@ class FleetView:
         return int(row[0])
 
     def _build(self, rows: list[AlertRow], lights: list[Alert], seq: int, label_n: int) -> Snapshot:
-        by_id = {r.id: r for r in rows}
-        revised_by = conclusions(lights)
+        by_key = {r.ref: r for r in rows}
+        by_id: dict[str, list[AlertRow]] = {}
+        for r in rows:
+            by_id.setdefault(r.id, []).append(r)
+        revised_by = {k.ref: v.ref for k, v in conclusions(lights).items()}
         grouped = group_sites(lights, radius_m=self.site_radius_m)
-        # Latest label per anchor alert id; a site takes the newest among its alerts' anchors.
+        # Latest label per anchor alert ref; a site takes the newest among its alerts' anchors.
         latest: dict[str, Label] = {}
         for lab in reversed(self.labels.all()):
-            latest[lab.site_id] = lab
+            anchor = lab.site_id
+            if anchor not in by_key:
+                # Written before alerts were keyed per car: the anchor is a bare id. It stands
+                # for the one alert of the label's fleet with that id; if two cars of the fleet
+                # sent it, which one was meant is unknown, and the label is left unattached.
+                same = [r for r in by_id.get(anchor, []) if r.fleet == lab.fleet]
+                if len(same) != 1:
+                    continue
+                anchor = same[0].ref
+            latest[anchor] = lab
         sites: list[SiteView] = []
         site_of: dict[str, SiteView] = {}
         for s in grouped:
-            members = [by_id[i] for i in s.alert_ids if i in by_id]
-            first = min(members, key=lambda r: (r.detected_ns, r.id))
+            members = [by_key[k] for k in s.alert_keys if k in by_key]
+            first = min(members, key=lambda r: (r.detected_ns, r.id, r.vehicle))
             # A label put on a site through an early alert stays with the alert concluding it.
-            anchors = [*s.alert_ids]
+            anchors = [*s.alert_keys]
             anchors += [
-                r.revises for r in members if r.revises and revised_by.get(r.revises) == r.id
+                f"{r.fleet}/{r.vehicle}/{r.revises}"
+                for r in members
+                if r.revises and revised_by.get(f"{r.fleet}/{r.vehicle}/{r.revises}") == r.ref
             ]
-            found = [latest[i] for i in anchors if i in latest]
+            found = [latest[k] for k in anchors if k in latest]
             view = SiteView(
-                site_id=first.id,
+                site_id=first.ref,
                 site=s,
                 vehicle_names=sorted({r.vehicle for r in members}),
                 label=max(found, key=lambda lab: lab.n) if found else None,
             )
             sites.append(view)
-            for i in s.alert_ids:
-                site_of[i] = view
+            for k in s.alert_keys:
+                site_of[k] = view
         return Snapshot(
             rows=rows,
             lights=lights,
             # Newest detection first; ties (one block's events) by insertion, newest first.
             newest=sorted(rows, key=lambda r: (r.detected_ns, r.seq), reverse=True),
+            by_key=by_key,
             by_id=by_id,
             sites=sites,
             site_of=site_of,
@@ -269,15 +303,16 @@ class FleetView:
             label_n=label_n,
         )
 
-    def alert(self, alert_id: str) -> tuple[AlertRow, Alert] | None:
-        """The stored alert with this id, in full (excerpt included), or None."""
+    def alert(self, key: AlertKey) -> tuple[AlertRow, Alert] | None:
+        """The stored alert with this (fleet, vehicle, id), in full (excerpt included), or None."""
         snap = self.snapshot()
-        row = snap.by_id.get(alert_id)
+        row = snap.by_key.get(key.ref)
         if row is None:
             return None
         with self._lock:
             found = self._db.execute(
-                "SELECT payload FROM alerts WHERE id = ?", (alert_id,)
+                "SELECT payload FROM alerts WHERE fleet = ? AND vehicle = ? AND id = ?",
+                (key.fleet, key.vehicle, key.id),
             ).fetchone()
         if found is None:
             return None

@@ -248,10 +248,11 @@ function alertsPage() {
           {
             class: [a.seq > fresh && fresh >= 0 ? "fresh" : "", a.revised_by ? "superseded" : "", a.stage === "withdrawn" ? "withdrawn" : ""].join(" ").trim() || null,
             "data-id": a.id,
+            "data-key": a.key,
             "data-kind": a.kind,
             "data-stage": a.stage,
           },
-          el("td", { "data-h": "Detected" }, el("a", { href: alertHref(a.id) }, fmtTime(a.detected_ns)), el("div", { class: "muted small" }, ago(a.detected_ns))),
+          el("td", { "data-h": "Detected" }, el("a", { href: alertHref(a.key) }, fmtTime(a.detected_ns)), el("div", { class: "muted small" }, ago(a.detected_ns))),
           el("td", { "data-h": "Vehicle" }, a.vehicle, el("span", { class: "muted" }, ` ${a.side}`)),
           el("td", { "data-h": "Kind" }, kindBadge(a.kind), " ", ...stageBadges(a)),
           el("td", { "data-h": "Score", class: "num" }, a.score.toFixed(2)),
@@ -377,13 +378,13 @@ function dl(pairs) {
   );
 }
 
-function alertPage(id) {
+function alertPage(key) {
   main.replaceChildren(el("p", { class: "muted" }, "loading\u2026"));
   let shown = false;
   async function load() {
     let a;
     try {
-      a = await api("/api/alerts/" + encodeURIComponent(id));
+      a = await api("/api/alerts/" + keyPath(key));
     } catch (e) {
       main.replaceChildren(el("h1", {}, "Alert"), el("p", { class: "bad" }, e.message), el("p", {}, el("a", { href: "/" }, "\u2039 all alerts")));
       return;
@@ -395,7 +396,7 @@ function alertPage(id) {
     // The other end of a lifecycle link, with its kind and stage when the wayside has it.
     const related = (otherId, other) =>
       otherId
-        ? [el("a", { href: alertHref(otherId), class: "related" }, other ? `${other.stage} ${other.kind} ${fmtTime(other.detected_ns)}` : otherId), other ? "" : el("span", { class: "muted" }, " (not received yet)")]
+        ? [el("a", { href: alertHref(sameCar(a, otherId)), class: "related" }, other ? `${other.stage} ${other.kind} ${fmtTime(other.detected_ns)}` : otherId), other ? "" : el("span", { class: "muted" }, " (not received yet)")]
         : null;
     const STAGE_TEXT = { early: "early: first look at a large impact", final: "final", withdrawn: "withdrawn: not a defect after all" };
     const site = a.site;
@@ -577,9 +578,9 @@ function live() {
 async function start() {
   const parts = location.pathname.split("/").filter(Boolean);
   let page = "alerts";
-  if (parts[0] === "alerts" && parts.length === 2) {
+  if (parts[0] === "alerts" && (parts.length === 2 || parts.length === 4)) {
     page = "alert";
-    alertPage(decodeURIComponent(parts[1]));
+    alertPage(parts.slice(1).map(decodeURIComponent).join("/"));
   } else if (parts[0] === "sites") {
     page = "sites";
     sitesPage();

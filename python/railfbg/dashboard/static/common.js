@@ -75,8 +75,22 @@ function fmtLatLon(lat, lon) {
   return lat === null || lat === undefined ? "" : `${lat.toFixed(6)}, ${lon.toFixed(6)}`;
 }
 
-function alertHref(id) {
-  return "/alerts/" + encodeURIComponent(id);
+// An alert is named by its key, "fleet/vehicle/id" (ids are per car): three path segments.
+// Fleet and vehicle never hold "/", so the id is the rest; an odd id an older collector stored
+// may hold "/" or "%", encoding keeps it one segment.
+function keyPath(key) {
+  const parts = key.split("/");
+  if (parts.length < 3) return encodeURIComponent(key); // an old bare id
+  return [parts[0], parts[1], parts.slice(2).join("/")].map(encodeURIComponent).join("/");
+}
+
+function alertHref(key) {
+  return "/alerts/" + keyPath(key);
+}
+
+// The key of another alert of the same car (what "revises" names).
+function sameCar(a, id) {
+  return `${a.fleet}/${a.vehicle}/${id}`;
 }
 
 function kindBadge(kind) {
@@ -89,9 +103,9 @@ function stageBadges(a) {
   if (a.stage === "early") out.push(el("span", { class: "badge stage-early", title: "first look at a large impact; the full classification follows" }, "early"));
   if (a.stage === "withdrawn") out.push(el("span", { class: "badge stage-withdrawn", title: "the early alert it revises was not a defect" }, "withdrawn"));
   if (a.revised_by) {
-    out.push(" ", el("a", { class: "badge stage-superseded", href: alertHref(a.revised_by), title: "concluded by a later alert" }, "superseded ›"));
+    out.push(" ", el("a", { class: "badge stage-superseded", href: alertHref(a.revised_by_key), title: "concluded by a later alert" }, "superseded ›"));
   } else if (a.stage === "final" && a.revises) {
-    out.push(el("a", { class: "badge stage-concludes", href: alertHref(a.revises), title: "concludes an early alert" }, "‹ concludes early"));
+    out.push(el("a", { class: "badge stage-concludes", href: alertHref(sameCar(a, a.revises)), title: "concludes an early alert" }, "‹ concludes early"));
   }
   return out;
 }
