@@ -113,3 +113,27 @@ def test_indexed_grouping_equals_brute_force(
     ]
     got = sorted(s.alert_ids for s in group_sites(alerts, radius_m=radius_m))
     assert got == brute_force(alerts, radius_m)
+
+
+def test_one_id_from_two_vehicles_is_two_alerts() -> None:
+    # Ids are per vehicle: the same id from v1 and v2 at one place is two passes of a site.
+    sites = group_sites([at("v1", 1000.0, 0, alert_id="x"), at("v2", 1001.0, 600, alert_id="x")])
+    (s,) = sites
+    assert (s.alerts, s.vehicles, s.passes, s.confirmed) == (2, 2, 2, True)
+    assert s.alert_ids == ["x", "x"] and s.alert_keys == ["f1/v1/x", "f1/v2/x"]
+
+
+def test_a_conclusion_replaces_only_its_own_vehicles_early_alert() -> None:
+    from railfbg.alerts.identity import AlertKey
+    from railfbg.alerts.sites import conclusions
+
+    early1 = at("v1", 1000.0, 0, kind="break", alert_id="e", stage="early")
+    early2 = at("v2", 3000.0, 5, kind="break", alert_id="e", stage="early")
+    final1 = at("v1", 1000.0, 1, alert_id="c", stage="final", revises="e")
+    got = conclusions([early1, early2, final1])
+    assert got == {AlertKey("f1", "v1", "e"): AlertKey("f1", "v1", "c")}
+    sites = group_sites([early1, early2, final1])
+    assert [(s.odometer_m, s.alert_keys, s.kind) for s in sites] == [
+        (1000.0, ["f1/v1/c"], "crack"),
+        (3000.0, ["f1/v2/e"], "break"),
+    ]

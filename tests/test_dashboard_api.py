@@ -609,3 +609,98 @@ def test_a_database_path_with_uri_characters(tmp_path: Path) -> None:
     insert(path, [make_alert(1)])
     with DashboardServer(DashboardConfig(path, port=0)).start() as srv:
         assert Client(srv).get("/api/alerts")["total"] == 1
+
+
+def test_two_cars_with_one_alert_id_are_two_alerts_pages_and_sites(db: Path, serve: Any) -> None:
+    # Ids are per car (issue 17): car-0001 and car-0002 both sent "a0001", far apart.
+    mine = make_alert(1, odometer_m=1000.0)
+    theirs = make_alert(1, vehicle="car-0002", odometer_m=5000.0, kind="break")
+    insert(db, [mine, theirs, make_alert(2, odometer_m=9000.0)])
+    _, c = serve()
+    doc = c.get("/api/alerts")
+    assert doc["total"] == doc["matched"] == 3
+    assert sorted(a["key"] for a in doc["alerts"]) == [
+        "f1/car-0001/a0001",
+        "f1/car-0001/a0002",
+        "f1/car-0002/a0001",
+    ]
+    assert len(c.get("/api/alerts?vehicle=car-0002")["alerts"]) == 1
+    # Their pages are separate: each its own car, place and kind.
+    one = c.get("/api/alerts/f1/car-0001/a0001")
+    two = c.get("/api/alerts/f1/car-0002/a0001")
+    assert (one["vehicle"], one["odometer_m"], one["kind"]) == ("car-0001", 1000.0, "crack")
+    assert (two["vehicle"], two["odometer_m"], two["kind"]) == ("car-0002", 5000.0, "break")
+    assert one["site_id"] == "f1/car-0001/a0001" and two["site_id"] == "f1/car-0002/a0001"
+    # The same ref as one encoded segment, as the page's own fetches may send it.
+    assert c.get("/api/alerts/" + quote("f1/car-0002/a0001", safe=""))["vehicle"] == "car-0002"
+    # The old id-only route: fine for a unique id, refused with the refs for a shared one.
+    assert c.get("/api/alerts/a0002")["key"] == "f1/car-0001/a0002"
+    msg = c.error("GET", "/api/alerts/a0001", 409)
+    assert msg == (
+        "alert id 'a0001' was sent by 2 vehicles (f1/car-0001/a0001, f1/car-0002/a0001): "
+        "name one as fleet/vehicle/id"
+    )
+    c.error("GET", "/api/sites/a0001", 409)
+    c.error("GET", "/api/alerts/f1/car-0003/a0001", 404)
+    # Three sites, and a mark on one car's site stays there.
+    assert [s["alert_keys"] for s in c.get("/api/sites")["sites"]] == [
+        ["f1/car-0001/a0001"],
+        ["f1/car-0002/a0001"],
+        ["f1/car-0001/a0002"],
+    ]
+    got, lab = c.mark("f1/car-0002/a0001", "confirmed_defect")
+    assert got == 201 and lab["site_id"] == "f1/car-0002/a0001"
+    assert lab["alert_ids"] == ["f1/car-0002/a0001"]
+    got, err = c.mark("a0001", "false_alarm")
+    assert got == 409 and "2 vehicles" in err["error"]["message"]
+    labels = {s["site_id"]: s["label"] for s in c.get("/api/sites")["sites"]}
+    assert labels["f1/car-0002/a0001"]["status"] == "confirmed_defect"
+    assert labels["f1/car-0001/a0001"] is None and labels["f1/car-0001/a0002"] is None
+    marked = {a["key"]: a["label"] for a in c.get("/api/alerts")["alerts"]}
+    assert marked == {
+        "f1/car-0001/a0001": None,
+        "f1/car-0001/a0002": None,
+        "f1/car-0002/a0001": "confirmed_defect",
+    }
+    rows = [json.loads(x) for x in c.request("GET", "/api/labels/export")[2].splitlines()]
+    assert [(r["alert_id"], r["vehicle"], r["label"]) for r in rows] == [
+        ("a0001", "car-0002", "confirmed_defect")
+    ]
+
+
+def test_two_cars_with_one_alert_id_at_one_place_are_two_alerts_of_one_site(
+    db: Path, serve: Any
+) -> None:
+    insert(db, [make_alert(1), make_alert(1, vehicle="car-0002", detected_ns=NOW + 5 * 10**9)])
+    _, c = serve()
+    (site,) = c.get("/api/sites")["sites"]
+    assert (site["alerts"], site["vehicles"], site["confirmed"]) == (2, 2, True)
+    assert site["alert_keys"] == ["f1/car-0001/a0001", "f1/car-0002/a0001"]
+    assert site["site_id"] == "f1/car-0001/a0001"  # the earlier detection
+    detail = c.get("/api/sites/" + quote(site["site_id"], safe=""))["alerts_detail"]
+    assert [a["vehicle"] for a in detail] == ["car-0001", "car-0002"]
+    # The three-segment form of the site route names the same site.
+    assert c.get("/api/sites/f1/car-0002/a0001")["site_id"] == "f1/car-0001/a0001"
+
+
+def test_a_label_from_before_per_car_keys_attaches_while_its_id_is_unique(
+    db: Path, serve: Any
+) -> None:
+    from railfbg.dashboard.labels import LabelStore
+
+    insert(db, [make_alert(1), make_alert(2, odometer_m=5000.0)])
+    labels = LabelStore(db)
+    try:
+        for anchor in ("a0001", "a0002"):  # bare ids, as the dashboard wrote them before
+            labels.add(
+                site_id=anchor, fleet="f1", odometer_m=0.0, lat_deg=None, lon_deg=None,
+                alert_ids=[anchor], status="inspected",
+            )  # fmt: skip
+    finally:
+        labels.close()
+    # a0002 is then sent by a second car at the same fleet: which one was meant is unknown.
+    insert(db, [make_alert(2, vehicle="car-0002", odometer_m=7000.0)])
+    _, c = serve()
+    got = {s["site_id"]: s["label"] for s in c.get("/api/sites")["sites"]}
+    assert got["f1/car-0001/a0001"]["status"] == "inspected"
+    assert got["f1/car-0001/a0002"] is None and got["f1/car-0002/a0002"] is None
