@@ -555,7 +555,7 @@ def test_early_withdrawn_and_superseded_alerts_are_marked(
 
     assert page.js(f"{row(early)}.querySelector('.badge.stage-early').textContent") == "early"
     link = page.js(f"{row(early)}.querySelector('a.stage-superseded').getAttribute('href')")
-    assert link == f"/alerts/{final.id}"
+    assert link == f"/alerts/f1/car-0200/{final.id}"
     assert page.js(f"{row(early)}.classList.contains('superseded')")
     assert page.js(f"{row(early)}.querySelector('td[data-h=Site]').textContent") == "\u2014"
     assert page.js(f"{row(final)}.querySelector('a.stage-concludes') !== null")
@@ -573,7 +573,43 @@ def test_early_withdrawn_and_superseded_alerts_are_marked(
     page.goto(srv.url + f"alerts/{quote(early.id)}")
     page.wait("document.querySelector('a.related') !== null", what="the revised-by link")
     assert page.js("document.querySelector('a.related').getAttribute('href')") == (
-        f"/alerts/{final.id}"
+        f"/alerts/f1/car-0200/{final.id}"
     )
     assert "final crack" in page.js("document.querySelector('a.related').textContent")
+    assert page.errors == []
+
+
+def test_two_cars_with_one_alert_id_are_two_rows_and_two_pages(
+    page: Page, serve: Any, store_path: Path
+) -> None:
+    t = time.time_ns()
+    mine = new_alert("car-0300", 40000.0, alert_id="same-id", detected_ns=t)
+    theirs = new_alert("car-0301", 45000.0, kind="crack", alert_id="same-id", detected_ns=t + 1)
+    insert(store_path, mine, theirs)
+    srv = serve()
+    page.goto(srv.url)
+    page.wait(f"{ROWS}.length === 20", what="the 18 demo alerts and the two cars' alerts")
+    rows = "[...document.querySelectorAll('#alert-rows tr[data-id=\"same-id\"]')]"
+    assert page.js(f"{rows}.map(r => r.dataset.key)") == [
+        "f1/car-0301/same-id",
+        "f1/car-0300/same-id",
+    ]
+    assert page.js(f"{rows}.map(r => r.querySelector('a').getAttribute('href'))") == [
+        "/alerts/f1/car-0301/same-id",
+        "/alerts/f1/car-0300/same-id",
+    ]
+    for vehicle, kind in (("car-0300", "break"), ("car-0301", "crack")):
+        page.goto(srv.url + f"alerts/f1/{vehicle}/same-id")
+        page.wait("document.querySelectorAll('svg.plot').length === 5", what=f"{vehicle}'s plots")
+        text = page.js("document.querySelector('main').innerText")
+        assert vehicle in text and kind in text
+    # Each has its own site, marked on its own.
+    page.goto(srv.url + "sites")
+    row = "document.querySelector('tr[data-site=\"f1/car-0301/same-id\"]')"
+    page.wait(f"{row} !== null", what="the second car's site row")
+    page.js(f"{row}.querySelector('button[data-status=inspected]').click()")
+    page.wait(f"{row}.querySelector('.badge.label-inspected') !== null", what="the mark")
+    labels = {s["site_id"]: s["label"] for s in api(srv, "/api/sites")["sites"]}
+    assert labels["f1/car-0301/same-id"]["status"] == "inspected"
+    assert labels["f1/car-0300/same-id"] is None
     assert page.errors == []
