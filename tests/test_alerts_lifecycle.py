@@ -15,6 +15,7 @@ import pytest
 from alerts_helpers.legacy import old_database
 from alerts_helpers.lifecycle import staged_alert
 from railfbg.alerts import Alert, AlertStore, HistoryFilter, group_sites
+from railfbg.alerts.identity import AlertKey
 from railfbg.alerts.sites import conclusions, standing
 
 S = 1_000_000_000
@@ -135,7 +136,7 @@ def test_a_second_conclusion_does_not_depend_on_arrival(tmp_path: Path) -> None:
         for a in order:
             store.insert([a])
         assert revised_by(store)["e1"] == "f1c"
-        assert conclusions(order) == {"e1": "f1c"}
+        assert conclusions(order) == {AlertKey.of(EARLY): AlertKey.of(FINAL)}
         store.close()
 
 
