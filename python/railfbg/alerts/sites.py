@@ -43,18 +43,20 @@ def conclusions(alerts: Iterable[Alert]) -> dict[AlertKey, AlertKey]:
     (:meth:`~railfbg.alerts.store.AlertStore.history`), which gives the concluding id.
     """
     items = list(alerts)
-    present = {AlertKey.of(a) for a in items}
-    best: dict[AlertKey, Alert] = {}
+    # Plain tuples while scanning (this runs over every alert on each regrouping); AlertKeys
+    # only for the few conclusions found.
+    present = {(a.fleet, a.vehicle, a.id) for a in items}
+    best: dict[tuple[str, str, str], Alert] = {}
     for a in items:
         if a.revises is None:
             continue
-        k = AlertKey(a.fleet, a.vehicle, a.revises)
+        k = (a.fleet, a.vehicle, a.revises)
         if k not in present:
             continue
         held = best.get(k)
         if held is None or (a.detected_ns, a.id) < (held.detected_ns, held.id):
             best[k] = a
-    return {revised: AlertKey.of(a) for revised, a in best.items()}
+    return {AlertKey(*revised): AlertKey.of(a) for revised, a in best.items()}
 
 
 def standing(alerts: Sequence[Alert]) -> list[Alert]:
@@ -218,7 +220,8 @@ def group_sites(
                 first_ns=min(a.detected_ns for a in acc.members),
                 last_ns=max(a.detected_ns for a in acc.members),
                 alert_ids=sorted(a.id for a in acc.members),
-                alert_keys=sorted(AlertKey.of(a).ref for a in acc.members),
+                # AlertKey.ref, spelled out: this runs for every alert on each regrouping.
+                alert_keys=sorted(f"{a.fleet}/{a.vehicle}/{a.id}" for a in acc.members),
             )
         )
     sites.sort(key=lambda s: (s.fleet, s.odometer_m))

@@ -203,7 +203,7 @@ def alert_summary(
     ref; the document gives its id as ``revised_by`` and its ref as ``revised_by_key``), its
     site's id, confirmation and label."""
     d = dict(vars(r))  # flat dataclass: a copy of its fields, without asdict's deep copy
-    d["key"] = r.ref
+    d["key"] = d.pop("ref")
     # The same car's: the ref's id is what follows fleet/vehicle/ (railfbg.alerts.identity).
     d["revised_by"] = None if revised_by is None else revised_by.split("/", 2)[2]
     d["revised_by_key"] = revised_by

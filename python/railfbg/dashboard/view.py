@@ -64,16 +64,17 @@ class AlertRow:
     received_ns: int
     stage: str = "final"
     revises: str | None = None
+    # Its identity as ``fleet/vehicle/id`` (AlertKey.ref), made once: every list request and
+    # snapshot rebuild looks rows up by it.
+    ref: str = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "ref", f"{self.fleet}/{self.vehicle}/{self.id}")
 
     @property
     def key(self) -> AlertKey:
         """Its identity: (fleet, vehicle, id)."""
         return AlertKey(self.fleet, self.vehicle, self.id)
-
-    @property
-    def ref(self) -> str:
-        """Its identity as ``fleet/vehicle/id``."""
-        return f"{self.fleet}/{self.vehicle}/{self.id}"
 
     def light_alert(self) -> Alert:
         """An :class:`Alert` with an empty excerpt, enough for site grouping."""
