@@ -234,27 +234,43 @@ def test_early_alerts_are_sent_at_once_and_concluded_once() -> None:
 # -- a capture through the whole chain ---------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def break_capture(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """1.2 s at 1 MS/s: a 40 mm break on the left rail 4 m in, plain track on the right."""
-    d = tmp_path_factory.mktemp("capture")
-    sc = dict(speed=10.0, track_length=20.0, start_position=2.0, duration=1.2, output_rate=10_000.0)
-    left = simulate(Scenario(**sc, items=(TrackItem("break", 6.0, gap=0.04),), seed=1))
-    right = simulate(Scenario(**sc, seed=2))
-    n = round(1.2 * FS_IN)
+def sim_capture(path: Path, seconds: float, left: Scenario, right: Scenario) -> tuple[Path, Path]:
+    """A capture at 1 MS/s of two simulated wheels (the left on column 2, the right on 5)
+    through the interrogator's forward model, and its calibration: ``path`` and cal.json."""
+    n = round(seconds * FS_IN)
     t = np.arange(n) / FS_IN
     acc = np.zeros((n, 6))
-    for col, r in ((2, left), (5, right)):
+    for col, scen in ((2, left), (5, right)):
+        r = simulate(scen)
         a = r.acceleration["wheel"]
         acc[:, col] = np.interp(t, r.t - r.t[0], a - a.mean())
     model = InterrogatorModel(seed=3)
     counts = model.synthesizer(seed=4).counts(acc, np.zeros(n))
     cal = model.calibration()
-    cal_path = d / "cal.json"
+    cal_path = path.parent / "cal.json"
     cal.save(cal_path)
-    cap = d / "break.rfbg"
-    write_capture(cap, counts, cal.layout(), samples_per_frame=1000, t0_ns=1_700_000_000 * 10**9)
-    return cap, cal_path
+    write_capture(path, counts, cal.layout(), samples_per_frame=1000, t0_ns=1_700_000_000 * 10**9)
+    return path, cal_path
+
+
+def argmax_decisions(det: Detector) -> Detector:
+    """The same networks deciding by raw argmax, the early look and the final one: for tests of
+    the plumbing, which need events whatever the shipped operating points call on one signal
+    (they call about half the breaks: docs/detection/report.md)."""
+    import dataclasses
+
+    from railfbg.detect.classes import Decision
+
+    return dataclasses.replace(det, decision=Decision(), early_decision=Decision())
+
+
+@pytest.fixture(scope="module")
+def break_capture(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """1.2 s at 1 MS/s: a 40 mm break on the left rail 4 m in, plain track on the right."""
+    d = tmp_path_factory.mktemp("capture")
+    sc = dict(speed=10.0, track_length=20.0, start_position=2.0, duration=1.2, output_rate=10_000.0)
+    left = Scenario(**sc, items=(TrackItem("break", 6.0, gap=0.04),), seed=1)
+    return sim_capture(d / "break.rfbg", 1.2, left, Scenario(**sc, seed=2))
 
 
 def _free_port() -> int:
@@ -267,16 +283,10 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def eager_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The shipped networks deciding by raw argmax, the early look and the final one: the
-    early-alert lifecycle through the whole chain is under test here, not the shipped operating
-    points (which call about half the breaks: docs/detection/report.md)."""
-    import dataclasses
-
-    from railfbg.detect.classes import Decision
-
-    det = Detector.load()
+    """The shipped networks deciding by raw argmax (:func:`argmax_decisions`), as a model file:
+    the early-alert lifecycle through the whole chain is under test with it."""
     path = tmp_path_factory.mktemp("model") / "eager.npz"
-    dataclasses.replace(det, decision=Decision(), early_decision=Decision()).save(path)
+    argmax_decisions(Detector.load()).save(path)
     return path
 
 

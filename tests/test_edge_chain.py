@@ -8,14 +8,12 @@ photodiode counts in a .rfbg), replayed through the Rust engine's threads; the o
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from railfbg.detect.classes import Decision
 from railfbg.detect.detector import Detector
 from railfbg.detect.events import Event
 from railfbg.dsp import Chain, WaveletCascade
@@ -23,9 +21,9 @@ from railfbg.edge.engine import Engine, EngineConfig, FeatureBlock, ModelMismatc
 from railfbg.edge.pipeline import FixedSpeed, Pipeline, load_detector
 from railfbg.errors import CalibrationError, RailfbgError
 from railfbg.ingest import Calibration, read_capture
-from railfbg.ingest.capture import write_capture
-from railfbg.sim import Scenario, TrackItem, simulate
+from railfbg.sim import Scenario, TrackItem
 from railfbg.sim.interrogator import InterrogatorModel
+from test_edge import argmax_decisions, sim_capture
 
 FS_IN = 1_000_000
 SECONDS = 1.6
@@ -40,22 +38,9 @@ def capture(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     sc = dict(
         speed=10.0, track_length=24.0, start_position=2.0, duration=SECONDS, output_rate=10_000.0
     )
-    left = simulate(Scenario(**sc, items=(TrackItem("break", 6.0, gap=0.04),), seed=1))
-    right = simulate(Scenario(**sc, items=(TrackItem("break", 12.0, gap=0.04),), seed=3))
-    n = round(SECONDS * FS_IN)
-    t = np.arange(n) / FS_IN
-    acc = np.zeros((n, 6))
-    for col, r in ((2, left), (5, right)):
-        a = r.acceleration["wheel"]
-        acc[:, col] = np.interp(t, r.t - r.t[0], a - a.mean())
-    model = InterrogatorModel(seed=3)
-    counts = model.synthesizer(seed=4).counts(acc, np.zeros(n))
-    cal = model.calibration()
-    cal_path = d / "cal.json"
-    cal.save(cal_path)
-    cap = d / "breaks.rfbg"
-    write_capture(cap, counts, cal.layout(), samples_per_frame=1000, t0_ns=1_700_000_000 * 10**9)
-    return cap, cal_path
+    left = Scenario(**sc, items=(TrackItem("break", 6.0, gap=0.04),), seed=1)
+    right = Scenario(**sc, items=(TrackItem("break", 12.0, gap=0.04),), seed=3)
+    return sim_capture(d / "breaks.rfbg", SECONDS, left, right)
 
 
 class RecordingSpeed:
@@ -109,9 +94,7 @@ def test_the_car_path_gives_the_offline_detectors_events_bit_for_bit(
 ) -> None:
     cap, cal = capture
     shipped, _ = load_detector("default")
-    # The shipped networks deciding by raw argmax: the comparison needs events, whatever the
-    # shipped operating point calls on this one capture.
-    det = dataclasses.replace(shipped, decision=Decision(), early_decision=Decision())
+    det = argmax_decisions(shipped)  # the comparison needs events on this one capture
     assert det.features.input_scale != 1.0  # the scale is on the path under test
     blocks, car, odo = _engine_run(det, cap, cal, block_samples)
     acc = np.concatenate([b.acceleration for b in blocks])

@@ -146,12 +146,9 @@ def _lowest_threshold(
     cands = np.unique(np.concatenate([[1.0], scores[plain | feat]]))
     plain_s = np.sort(scores[plain])
     # A feature pass alarms when any of its candidates does: its highest score decides.
-    runs = z.feature_run[feat]
-    top = np.full(max(len(np.unique(runs)), 0), 0.0)
-    if runs.size:
-        uniq, inv = np.unique(runs, return_inverse=True)
-        top = np.zeros(uniq.size)
-        np.maximum.at(top, inv, scores[feat])
+    uniq, inv = np.unique(z.feature_run[feat], return_inverse=True)
+    top = np.zeros(uniq.size)
+    np.maximum.at(top, inv, scores[feat])
     top.sort()
 
     def rates(t: float) -> tuple[float, float]:

@@ -258,29 +258,44 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _train_cached(args: argparse.Namespace, cfg: Any) -> Any:
-    """Event training through one corpus's candidate table (cached with --table)."""
+def _corpus_table(
+    directory: Path,
+    cfg: Any,
+    variants: list[Any],
+    cache: Path | None,
+    seed: int,
+    workers: int | None,
+    name: str,
+) -> Any:
+    """A corpus's candidate table (railfbg.detect.table.from_corpus, cached in ``cache``), with
+    a progress bar over its passes; a bad corpus is a one-line CommandError."""
     from railfbg.detect import table
-    from railfbg.detect.training import train_table
     from railfbg.errors import CommandError
     from railfbg.progress import bar
 
+    try:
+        n = int(json.loads((directory / "manifest.json").read_text())["n_passes"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise CommandError(f"{directory}: not a corpus ({exc})") from None
+    print(f"{name}: candidate table of {n} passes x {len(variants)} variants")
+    try:
+        return table.from_corpus(
+            directory, cfg.features, variants, cache=cache, seed=seed,
+            response_s=cfg.response_s, lead_s=cfg.lead_s, workers=workers, progress=bar(n),
+        )  # fmt: skip
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+
+
+def _train_cached(args: argparse.Namespace, cfg: Any) -> Any:
+    """Event training through one corpus's candidate table (cached with --table)."""
+    from railfbg.detect.training import train_table
+    from railfbg.errors import CommandError
+
     if len(args.corpus) != 1:
         raise CommandError("--table takes one corpus directory")
-    try:
-        n = int(json.loads((args.corpus[0] / "manifest.json").read_text())["n_passes"])
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise CommandError(f"{args.corpus[0]}: not a corpus ({exc})") from None
-    t = table.from_corpus(
-        args.corpus[0],
-        cfg.features,
-        cfg.variants(),
-        cache=args.table,
-        seed=cfg.seed,
-        response_s=cfg.response_s,
-        lead_s=cfg.lead_s,
-        workers=args.workers,
-        progress=bar(n),
+    t = _corpus_table(
+        args.corpus[0], cfg, cfg.variants(), args.table, cfg.seed, args.workers, "train"
     )
     det = train_table(t, cfg)
     det.meta["corpus"] = str(args.corpus[0])
@@ -336,7 +351,6 @@ def _evaluate_heldout(args: argparse.Namespace) -> int:
     from railfbg.detect.rbf import ModelFileError
     from railfbg.detect.training import TrainConfig, train_table
     from railfbg.errors import CommandError
-    from railfbg.progress import bar
 
     model = None
     if args.model is not None:
@@ -363,29 +377,12 @@ def _evaluate_heldout(args: argparse.Namespace) -> int:
     tables = args.tables
     tables.mkdir(parents=True, exist_ok=True)
 
-    def load(d: Path, vs: list[table.Variant], name: str, seed: int) -> table.Table:
-        try:
-            n = int(json.loads((d / "manifest.json").read_text())["n_passes"])
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise CommandError(f"{d}: not a corpus ({exc})") from None
-        print(f"{name}: candidate table of {n} passes x {len(vs)} variants")
-        try:
-            return table.from_corpus(
-                d,
-                cfg.features,
-                vs,
-                cache=tables / f"{name}.npz",
-                seed=seed,
-                response_s=cfg.response_s,
-                lead_s=cfg.lead_s,
-                workers=args.workers,
-                progress=bar(n),
-            )
-        except ValueError as exc:
-            raise CommandError(str(exc)) from None
-
-    train = load(args.train, cfg.variants(), "train", cfg.seed)
-    test = load(args.test, variants, "test", cfg.seed + 1)
+    train = _corpus_table(
+        args.train, cfg, cfg.variants(), tables / "train.npz", cfg.seed, args.workers, "train"
+    )
+    test = _corpus_table(
+        args.test, cfg, variants, tables / "test.npz", cfg.seed + 1, args.workers, "test"
+    )
     if model is None:
         print("training on every training pass")
         model = train_table(train, cfg)

@@ -134,24 +134,17 @@ def _early(det: Detector, table: Table) -> tuple[npt.NDArray[np.int64] | None, F
     return kind, score
 
 
-def probabilities(det: Detector, table: Table) -> FloatArray | None:
-    """Calibrated class probabilities of every candidate (None without a calibration)."""
-    if table.x.shape[0] == 0:
-        return np.zeros((0, 3))
-    return det.decision.probabilities(det.network.predict(table.x))
-
-
 def scores(det: Detector, table: Table) -> dict[str, Any]:
-    """Brier score and reliability curves (break, crack) of the calibrated probabilities of a
-    table's candidates against their labels."""
-    p = probabilities(det, table)
-    if p is None or p.shape[0] == 0:
+    """Brier score (calibrated, and of the raw argmax) and reliability curves (break, crack) of
+    the calibrated probabilities of a table's candidates against their labels; empty without a
+    calibration or candidates."""
+    if table.x.shape[0] == 0 or det.decision.calibration is None:
         return {}
+    y = det.network.predict(table.x)
+    p = det.decision.calibration.probabilities(y)
     return {
         "brier": brier(p, table.label),
-        "brier_raw_argmax": brier(
-            np.eye(3)[np.argmax(det.network.predict(table.x), axis=1)], table.label
-        ),
+        "brier_raw_argmax": brier(np.eye(3)[np.argmax(y, axis=1)], table.label),
         "reliability_break": reliability(p[:, 2], table.label == 2),
         "reliability_crack": reliability(p[:, 1], table.label == 1),
         "candidates": int(p.shape[0]),

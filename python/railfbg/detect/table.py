@@ -81,7 +81,10 @@ class Table:
 
     def select_runs(self, keep: Callable[[dict[str, Any]], bool]) -> Table:
         """The table of the runs for which ``keep(run)`` is true (runs renumbered)."""
-        mask = np.array([bool(keep(r)) for r in self.runs], dtype=bool)
+        return self.select_mask(np.array([bool(keep(r)) for r in self.runs], dtype=bool))
+
+    def select_mask(self, mask: npt.NDArray[np.bool_]) -> Table:
+        """The table of the runs where ``mask`` (bool[runs]) is true (runs renumbered)."""
         new_index = np.cumsum(mask) - 1
         rows = mask[self.run] if self.run.size else np.zeros(0, dtype=bool)
         return Table(

@@ -1,15 +1,19 @@
 """Training a detector on simulated passes: rows, targets, class balance, the RBF fit.
 
-Every pass is run through the very code the detector runs (``RowStream``), with white noise at
-each of the configured SNRs (the paper's four and a nearly clean one), so a model never sees a
-feature computed differently from how it will be computed on the car. Rows are chosen so that the
-rare samples carry weight: every row with a defect target, every row within ``context_s`` of any
-item (defect or track feature: the hard negatives), and a random share of the plain rows, capped
-at ``max_rows`` overall (k-means and the Gram matrix then take seconds, not minutes).
+Every pass is run through the very code the detector runs, so a model never sees a feature
+computed differently from how it will be computed on the car.
 
-The event detector's candidates are its rows; each candidate with an impact also gives its early
-look's features (railfbg.detect.candidates), and a second network of the same design is fitted
-to those with the same labels: the early network, which calls a break 20 ms after the impact.
+The event detector (the shipped one) trains from a candidate table (railfbg.detect.table: every
+pass at every noise variant, each read by a random sensor): the networks are fitted on the
+passes not held back, then calibrated and given operating points on those held back
+(:func:`train_table`). Each candidate with an impact also gives its early look's features, and
+a second network of the same design, the early network, is fitted to those with the same
+labels: it calls a break 20 ms after the impact.
+
+The paper's per-sample detector trains on rows (``RowStream``, :func:`select_rows`) chosen so
+that the rare samples carry weight: every row with a defect target, every row within
+``context_s`` of any item (the hard negatives), and a random share of the plain rows, capped at
+``max_rows`` overall.
 """
 
 from __future__ import annotations
@@ -32,14 +36,12 @@ from railfbg.detect.calibrate import (
     fit_calibration,
     zones,
 )
-from railfbg.detect.candidates import Candidate, CandidateStream
 from railfbg.detect.classes import Decision
 from railfbg.detect.config import FeatureConfig
 from railfbg.detect.corpus import Pass
 from railfbg.detect.dataset import PAPER_SNRS, add_noise, targets
 from railfbg.detect.detector import Detector
 from railfbg.detect.events import EventRule
-from railfbg.detect.features import ScaleStream
 from railfbg.detect.rbf import Committee, RBFNetwork
 from railfbg.detect.table import Table, Variant, build, training_variants, white
 
@@ -113,20 +115,6 @@ def pass_rows(
     return np.vstack([stream.process(noisy, lookup), stream.flush(lookup)])
 
 
-def pass_candidates(
-    p: Pass, fc: FeatureConfig, snr: float | None, rng: np.random.Generator
-) -> list[Candidate]:
-    """The candidate events (and their feature vectors) the detector finds in a pass at ``snr``."""
-    if p.fs != fc.fs:
-        raise ValueError(f"pass sampled at {p.fs} Hz, the features want {fc.fs} Hz")
-    noisy = add_noise(p.accel - p.accel.mean(), snr, rng) * fc.input_scale
-    scales = ScaleStream(fc.wavelet, fc.levels)
-    cands = CandidateStream(fc.levels, fc.fs, fc.candidates)
-    out = cands.process(scales.process(noisy)[1])
-    items = out + cands.process(scales.flush()[1]) + cands.flush()
-    return [c for c in items if isinstance(c, Candidate)]
-
-
 def _near_items(p: Pass, context_s: float) -> npt.NDArray[np.bool_]:
     near = np.zeros(p.x.size, dtype=bool)
     pad = context_s * p.speed
@@ -137,12 +125,10 @@ def _near_items(p: Pass, context_s: float) -> npt.NDArray[np.bool_]:
 
 @dataclass(frozen=True)
 class Rows:
-    """Training inputs ``x``, targets ``y`` and, for event features, each row's early-look
-    features (``early``, NaN rows where the candidate had no impact)."""
+    """The paper's per-sample training inputs ``x`` and targets ``y`` (0, 0.7, 1.0)."""
 
     x: FloatArray
     y: FloatArray
-    early: FloatArray | None
     manifest: dict[str, Any]
 
 
@@ -151,12 +137,16 @@ def select_rows(
     config: TrainConfig,
     progress: Callable[[int], None] | None = None,
 ) -> Rows:
-    """Training inputs, targets and a manifest (passes, rows per class, the corpus hash)."""
+    """The paper's per-sample training inputs, targets and a manifest (passes, rows per class,
+    the corpus hash). Event features go through a candidate table instead (:func:`train`)."""
+    if config.features.kind != "paper":
+        raise ValueError(
+            "select_rows makes the paper's per-sample rows: event features are "
+            "trained through a candidate table (train, train_table)"
+        )
     rng = np.random.default_rng(config.seed)
     xs: list[FloatArray] = []
     ys: list[FloatArray] = []
-    es: list[FloatArray] = []
-    nan_row = np.full(config.features.n_features, np.nan)
     digest = hashlib.sha256()
     n_pass = 0
     for p in passes:
@@ -164,17 +154,6 @@ def select_rows(
         # An impact shows a few ms before the wheel reaches the defect (the anti-alias filter
         # and the wheel's envelope over the edge).
         y = targets(p, config.response_s, lead_s=config.lead_s)
-        if config.features.kind == "event":
-            for snr in config.snrs:
-                for c in pass_candidates(p, config.features, snr, rng):
-                    xs.append(c.features[None, :])
-                    ys.append(np.array([y[c.start : c.end].max()]))
-                    ef = c.early_features
-                    es.append((nan_row if ef is None else ef)[None, :])
-            n_pass += 1
-            if progress is not None:
-                progress(n_pass)
-            continue
         keep = (y > 0) | _near_items(p, config.context_s)
         for snr in config.snrs:
             rows = pass_rows(p, config.features, snr, rng)
@@ -188,7 +167,6 @@ def select_rows(
         raise ValueError("no training passes")
     x = np.vstack(xs)
     yy = np.concatenate(ys)
-    early = np.vstack(es) if es else None
     if x.shape[0] > config.max_rows:
         # Keep every defect row if possible; thin the rest uniformly.
         pos = np.flatnonzero(yy > 0)
@@ -201,19 +179,14 @@ def select_rows(
             ]
         )
         x, yy = x[np.sort(idx)], yy[np.sort(idx)]
-        early = None if early is None else early[np.sort(idx)]
-    level = yy
-    if config.features.kind == "event":
-        # One output per class (none, crack, break), one-hot: a classifier, not a level.
-        yy = np.stack([yy == 0, (yy > 0) & (yy < 1), yy >= 1], axis=1).astype(np.float64)
     manifest = {
         "passes": n_pass,
         "rows": int(x.shape[0]),
-        "rows_crack": int(np.sum((level > 0) & (level < 1))),
-        "rows_break": int(np.sum(level >= 1)),
+        "rows_crack": int(np.sum((yy > 0) & (yy < 1))),
+        "rows_break": int(np.sum(yy >= 1)),
         "corpus_sha256": digest.hexdigest(),
     }
-    return Rows(x, yy, early, manifest)
+    return Rows(x, yy, manifest)
 
 
 def train(
@@ -289,7 +262,8 @@ def train_table(table: Table, config: TrainConfig | None = None) -> Detector:
     if table.x.shape[0] == 0:
         raise ValueError("no training candidates")
     pass_of_run = np.array([r["pass"] for r in table.runs], dtype=np.int64)
-    held = calibration_passes(pass_of_run, cfg.calibration_share, cfg.seed)[table.run]
+    held_run = calibration_passes(pass_of_run, cfg.calibration_share, cfg.seed)
+    held = held_run[table.run]
     fit_rows = ~held
     rng = np.random.default_rng(cfg.seed)
     idx = np.flatnonzero(fit_rows)
@@ -315,12 +289,11 @@ def train_table(table: Table, config: TrainConfig | None = None) -> Detector:
     }
     decision, early_decision = Decision(), Decision()
     if held.any():
-        cal = table.select_runs(
-            lambda r: bool(calibration_passes([r["pass"]], cfg.calibration_share, cfg.seed)[0])
-        )
+        cal = table.select_mask(held_run)
         z = zones(cal)
-        c = fit_calibration(net.predict(cal.x), cal.label)
-        point, reached = choose_point(c.probabilities(net.predict(cal.x)), z, cfg.budget)
+        y = net.predict(cal.x)
+        c = fit_calibration(y, cal.label)
+        point, reached = choose_point(c.probabilities(y), z, cfg.budget)
         decision = Decision(c, point)
         manifest["calibration"] = {
             "passes": int(np.unique([r["pass"] for r in cal.runs]).size),
@@ -330,9 +303,10 @@ def train_table(table: Table, config: TrainConfig | None = None) -> Detector:
         if early is not None:
             ok = finite_rows(cal.early)
             if ok.any() and np.all(np.bincount(cal.label[ok], minlength=3) > 0):
-                ce = fit_calibration(early.predict(cal.early[ok]), cal.label[ok])
+                ye = early.predict(cal.early[ok])
+                ce = fit_calibration(ye, cal.label[ok])
                 pe = np.zeros((cal.x.shape[0], 3))
-                pe[ok] = ce.probabilities(early.predict(cal.early[ok]))
+                pe[ok] = ce.probabilities(ye)
                 pe[~ok, 0] = 1.0
                 epoint, ereached = choose_point(pe, z, cfg.budget)
                 early_decision = Decision(ce, epoint)
