@@ -407,3 +407,110 @@ def test_route_judging_counts_each_alarm_where_it_falls() -> None:
     row = tally.row()
     assert row["alarms_per_1000_features"] == pytest.approx(1000.0 / n_features)
     assert row["break_recall_new"] == 1.0 and np.isnan(row["crack_recall_new"])
+
+
+# -- coverage and vigilance ---------------------------------------------------------------
+
+
+def test_coverage_counts_the_runs_over_each_stretch_and_round_trips(tmp_path: Path) -> None:
+    tm = TrackMap()
+    for span in ((0.0, 100.0), (50.0, 200.0), (-10.0, 20.0)):
+        tm.observe([], span)
+    assert tm.coverage == [
+        (-10.0, 0.0, 1),
+        (0.0, 20.0, 2),
+        (20.0, 50.0, 1),
+        (50.0, 100.0, 2),
+        (100.0, 200.0, 1),
+    ]
+    assert [tm.passes_at(x) for x in (-5, 10, 30, 75, 150, 250)] == [1, 2, 1, 2, 1, 0]
+    tm.save(tmp_path / "m.json")
+    assert TrackMap.load(tmp_path / "m.json").coverage == tm.coverage
+    # A map written before coverage existed loads with none.
+    d = tm.to_dict()
+    del d["coverage"]
+    (tmp_path / "old.json").write_text(json.dumps(d))
+    assert TrackMap.load(tmp_path / "old.json").coverage == []
+    d["coverage"] = [[0, 10, 1], [5, 20, 1]]
+    (tmp_path / "bad.json").write_text(json.dumps(d))
+    with pytest.raises(TrackMapError, match=r"bad\.json: bad track map contents.*overlap"):
+        TrackMap.load(tmp_path / "bad.json")
+
+
+def test_coverage_stays_bounded_and_never_overclaims(monkeypatch: pytest.MonkeyPatch) -> None:
+    import railfbg.detect.trackmap as trackmap
+
+    monkeypatch.setattr(trackmap, "MAX_COVERAGE", 8)
+    tm = TrackMap()
+    spans = [(10.0 * k, 10.0 * k + 5.0 + k) for k in range(12)] + [(0.0, 300.0)]
+    for lo, hi in spans:
+        tm.observe([], (lo, hi))
+    assert len(tm.coverage) <= 8
+    xs = np.linspace(-5.0, 305.0, 3101)
+    truth = np.array([sum(lo <= x <= hi for lo, hi in spans) for x in xs])
+    got = np.array([tm.passes_at(x) for x in xs])
+    assert np.all(got <= truth)  # merged stretches count the lower of the two
+    assert np.all(got[(xs > 0.5) & (xs < 299.5)] >= 1)
+
+
+class Graded:
+    """Toy network giving log-probabilities on input 0 (log10 peak |d1|): p_break 0.9 above
+    1.5, 0.3 between 0.5 and 1.5 (the crack band of :class:`Rule`), else 0.01; p_crack 0.01.
+    With the identity calibration the probabilities are exactly these."""
+
+    n_inputs = FeatureConfig(kind="event").n_features
+
+    def predict(self, x: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        f = np.atleast_2d(np.asarray(x, dtype=np.float64))[:, 0]
+        pb = np.where(f > 1.5, 0.9, np.where(f > 0.5, 0.3, 0.01))
+        out: npt.NDArray[np.float64] = np.log(np.stack([0.99 - pb, np.full_like(pb, 0.01), pb], 1))
+        return out
+
+
+def vigilant_detector() -> Detector:
+    from railfbg.detect.classes import Calibration, Decision, OperatingPoint
+
+    identity = Calibration(((1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0)), (0.0, 0.0, 0.0))
+    d = Decision(identity, OperatingPoint(0.5, 0.5), OperatingPoint(0.2, 0.5))
+    return Detector(Graded(), FeatureConfig(kind="event"), decision=d)
+
+
+def test_a_new_impact_where_the_map_saw_nothing_is_judged_vigilantly() -> None:
+    det, tm = vigilant_detector(), TrackMap()
+    new = [(150.0, 2.0), (250.0, 3.5)]  # a quiet joint, and a new impact in the crack band
+    x, odo = line(new, seed=9)
+    # On its own, or on the map's first or second run over the place, the default point decides.
+    assert alarms(det.detect(x, FS, position=odo)) == []
+    assert alarms(det.detect(x, FS, position=odo, track_map=TrackMap())) == []
+    x1, odo1 = line([(150.0, 2.0)], seed=1)
+    det.detect(x1, FS, position=odo1, track_map=tm)
+    assert tm.passes_at(250.0) == 1
+    assert alarms(det.detect(x, FS, position=odo, track_map=TrackMap.from_dict(tm.to_dict()))) == []
+    x2, odo2 = line([(150.0, 2.0)], seed=2, offset=1.0)
+    det.detect(x2, FS, position=odo2, track_map=tm)
+    # Two runs passed 250 m and saw nothing there: the new impact is called at the vigilant point.
+    events = alarms(det.detect(x, FS, position=odo, track_map=TrackMap.from_dict(tm.to_dict())))
+    assert [(e.kind, round(e.score, 6)) for e in events] == [("break", 0.3)]
+    assert abs(events[0].position_m - 250.0) < 1.0
+    # The same impact beside the joint (a bogie's wheelbase away) is not: the default decides.
+    x3, odo3 = line([(150.0, 2.0), (152.5, 3.5)], seed=3)
+    events = det.detect(x3, FS, position=odo3, track_map=TrackMap.from_dict(tm.to_dict()))
+    assert len(at(events, 152.5)) == 0 and alarms(events) == []
+    # A stream on the car judges it the same way, as it goes.
+    s = det.stream(FS, track_map=TrackMap.from_dict(tm.to_dict()))
+    got = []
+    for k in range(0, x.size, 997):
+        got += s.process(x[k : k + 997], position=odo[k : k + 997])
+    got += s.flush()
+    assert [(e.kind, round(e.score, 6)) for e in alarms(got)] == [("break", 0.3)]
+
+
+def test_a_defect_site_is_judged_vigilantly_on_every_later_run() -> None:
+    det, tm = vigilant_detector(), TrackMap()
+    x, odo = line([(220.0, 60.0)], seed=0)  # a break, called at the default point
+    assert [e.kind for e in alarms(det.detect(x, FS, position=odo, track_map=tm))] == ["break"]
+    # Next run the same break rings less (a slower car): the default point would let it pass.
+    x, odo = line([(220.0, 3.5)], seed=1)
+    assert alarms(det.detect(x, FS, position=odo)) == []
+    events = alarms(det.detect(x, FS, position=odo, track_map=tm))
+    assert [(e.kind, e.known) for e in events] == [("break", False)]

@@ -26,6 +26,8 @@ from railfbg.detect.events import Event, EventRule, EventTracker, Segment, kind_
 from railfbg.detect.features import FeatureStream, ScaleAligner, ScaleStream, paper_rows
 
 FloatArray = npt.NDArray[np.float64]
+Observer = Callable[[Candidate, str, float, float, "FloatArray | None"], None]
+"""What :attr:`DetectorBackend.observer` is called with (see there)."""
 
 
 class RowStream:
@@ -163,10 +165,11 @@ class DetectorBackend:
         )
         self._events = EventTracker(rule)
         self._early_sent: set[int] = set()  # candidates (first sample) with an early event
-        self.observer: Callable[[Candidate, str, float, float], None] | None = None
+        self.observer: Observer | None = None
         """Called with every closed candidate, its decision ("none", "crack", "break"), its time
-        (s) and odometer position (m), before its event (if any) is returned: how a track map
-        sees every candidate of a run (railfbg.detect.memory). None: nobody listens."""
+        (s), odometer position (m) and the network's outputs (float64[3], None for a one-output
+        network), before its event (if any) is returned: how a track map sees every candidate of
+        a run (railfbg.detect.memory). None: nobody listens."""
         self._n = 0
 
     @property
@@ -261,7 +264,7 @@ class DetectorBackend:
             row = final[c.start]
             if row.ndim == 1:  # one output per class: none, crack, break
                 k, p = self.decision.final(row)
-                self._observe(c, k)
+                self._observe(c, k, row)
                 concludes = c.start in self._early_sent
                 self._early_sent.discard(c.start)
                 if k != "none" or concludes:
@@ -269,15 +272,15 @@ class DetectorBackend:
                     out += self._to_events([s])
             else:
                 above = float(row) >= self.rule.open_level
-                self._observe(c, kind_of(float(row), self.rule) if above else "none")
+                self._observe(c, kind_of(float(row), self.rule) if above else "none", None)
                 if above:
                     out += self._to_events([Segment(c.start, c.end, c.impact, float(row))])
         return out
 
-    def _observe(self, c: Candidate, kind: str) -> None:
+    def _observe(self, c: Candidate, kind: str, outputs: FloatArray | None) -> None:
         if self.observer is not None:
             t = c.impact / self.features.fs - self.delay_s
-            self.observer(c, kind, t, self.odometry.position(t))
+            self.observer(c, kind, t, self.odometry.position(t), outputs)
 
     def _score(self, rows: FloatArray) -> FloatArray:
         if rows.shape[0] == 0:

@@ -7,6 +7,10 @@ and then applies the operating points: a break is called where ``p_break >= brea
 crack where ``p_crack >= crack_min``; each threshold is chosen in training for a stated false-alarm
 rate and written into the model file. Without a calibration the decision is the raw argmax (models
 of format version 1), and the score is the winning raw output.
+
+A model may carry a second, *vigilant* operating point: lower thresholds chosen for recall, used
+only where a track map has passed a place on several runs and never seen anything there (and at
+defect sites), so that what the map explains costs no alarm there (railfbg.detect.memory).
 """
 
 from __future__ import annotations
@@ -87,30 +91,36 @@ class Decision:
 
     calibration: Calibration | None = None
     point: OperatingPoint = field(default_factory=OperatingPoint)
+    vigilant: OperatingPoint | None = None
+    """The vigilant point (module doc); None: the model has none, ``point`` serves."""
 
     def probabilities(self, y: npt.ArrayLike) -> FloatArray | None:
         """Calibrated class probabilities float64[n, 3] of outputs ``y``, or None without a
         calibration."""
         return None if self.calibration is None else self.calibration.probabilities(y)
 
-    def classify(self, y: npt.ArrayLike) -> tuple[npt.NDArray[np.int64], FloatArray]:
+    def classify(
+        self, y: npt.ArrayLike, vigilant: bool = False
+    ) -> tuple[npt.NDArray[np.int64], FloatArray]:
         """Class indices (into :data:`CLASSES`) int64[n] and scores float64[n] of the outputs
-        ``y`` float64[n, 3]: the operating point on calibrated probabilities (the score is the
-        chosen class's probability), or the raw argmax and its output."""
+        ``y`` float64[n, 3]: the operating point (the vigilant one if asked and present) on
+        calibrated probabilities (the score is the chosen class's probability), or the raw
+        argmax and its output."""
         ya = np.atleast_2d(np.asarray(y, dtype=np.float64))
         rows = np.arange(ya.shape[0])
         if self.calibration is None:
             k = np.argmax(ya, axis=1).astype(np.int64)
             return k, ya[rows, k]
+        pt = self.vigilant if vigilant and self.vigilant is not None else self.point
         p = self.calibration.probabilities(ya)
-        k = np.where(
-            p[:, 2] >= self.point.break_min, 2, np.where(p[:, 1] >= self.point.crack_min, 1, 0)
-        ).astype(np.int64)
+        k = np.where(p[:, 2] >= pt.break_min, 2, np.where(p[:, 1] >= pt.crack_min, 1, 0)).astype(
+            np.int64
+        )
         return k, p[rows, k]
 
-    def final(self, y: FloatArray) -> tuple[str, float]:
+    def final(self, y: FloatArray, vigilant: bool = False) -> tuple[str, float]:
         """The class of one candidate's outputs ``y`` float64[3], and its score."""
-        k, score = self.classify(y)
+        k, score = self.classify(y, vigilant)
         return CLASSES[int(k[0])], float(score[0])
 
     def early(self, y: FloatArray) -> tuple[str, float]:

@@ -175,8 +175,11 @@ def _decision(d: dict[str, Any] | None) -> Decision:
     if d is None:
         return Decision()
     cal = d.get("calibration")
+    vig = d.get("vigilant")
     return Decision(
-        None if cal is None else Calibration.from_dict(cal), OperatingPoint(**d.get("point", {}))
+        None if cal is None else Calibration.from_dict(cal),
+        OperatingPoint(**d.get("point", {})),
+        None if vig is None else OperatingPoint(**vig),
     )
 
 
@@ -184,6 +187,7 @@ def _decision_dict(d: Decision) -> dict[str, Any]:
     return {
         "calibration": None if d.calibration is None else d.calibration.to_dict(),
         "point": asdict(d.point),
+        "vigilant": None if d.vigilant is None else asdict(d.vigilant),
     }
 
 
@@ -216,7 +220,12 @@ class DetectorStream:
         """The run against a track map (None without one)."""
         if track_map is not None:
             self.memory = RunMemory(
-                track_map, fc, rail, self.backend.odometry.position, defer=defer
+                track_map,
+                fc,
+                rail,
+                self.backend.odometry.position,
+                defer=defer,
+                decision=self.backend.decision,
             )
             self.backend.observer = self.memory.seen
 

@@ -7,6 +7,13 @@ it comes out (corrected position, ``known``, ``change``), and at the end of the 
 (:meth:`finish`, called by the stream's ``flush``) adds every candidate to the map with the run's
 final alignment, and makes the site of every alarm a defect site. The map is read, never
 written, until then: ``known`` always refers to the map as it was before the run.
+
+Vigilance: where the map has passed a place on at least :data:`VIGILANT_RUNS` runs and never
+seen a candidate there, and at a defect site, a candidate is judged at the model's vigilant
+operating point (railfbg.detect.classes) instead of its default one. Something new at a place
+the map knows to be quiet is far more likely a defect than the same impact met on a first run,
+where joints and frogs are what most impacts are; near a benign site the default point (and
+``known``) decides as before.
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ import numpy.typing as npt
 
 from railfbg.detect.align import IDENTITY, Alignment, align
 from railfbg.detect.candidates import Candidate
+from railfbg.detect.classes import Decision
 from railfbg.detect.config import FeatureConfig
 from railfbg.detect.events import Event
 from railfbg.detect.trackmap import Observation, Site, TrackMap, peaks_of
@@ -28,6 +36,13 @@ from railfbg.detect.trackmap import Observation, Site, TrackMap, peaks_of
 FloatArray = npt.NDArray[np.float64]
 ALIGN_WINDOW = 400
 """Candidates the running alignment uses (the latest): bounded work per candidate."""
+VIGILANT_RUNS = 2
+"""Runs that must have passed a place, seeing nothing there, before it is judged vigilantly."""
+SHADOW_M = 3.0
+"""No vigilance this close (m) to a benign site: a feature also shakes the axle box when the
+bogie's other wheelset hits it, a wheelbase (1.5-2 m on freight bogies) from where this wheel
+is, and odometry errs by about a metre between runs."""
+RANK = {"none": 0, "crack": 1, "break": 2}
 
 
 def trusted(site: Site) -> bool:
@@ -46,7 +61,8 @@ class RunMemory:
     (the signatures are fitted against speed). ``defer``: hold every event until
     :meth:`finish` and judge them all on the whole run's alignment (``Detector.detect``, which
     has the whole run; a stream on the car judges each event as it comes, on the alignment so
-    far)."""
+    far). ``decision``: the back end's, whose vigilant point (if any) applies where the map
+    has looked and found nothing (module doc)."""
 
     def __init__(
         self,
@@ -55,6 +71,7 @@ class RunMemory:
         rail: str = "",
         odometer: Callable[[float], float] | None = None,
         defer: bool = False,
+        decision: Decision | None = None,
     ) -> None:
         if features.kind != "event":
             raise ValueError("a track map needs the candidate detector (features kind 'event')")
@@ -74,12 +91,28 @@ class RunMemory:
         self._alarms: list[tuple[float, str]] = []  # odometer m, kind
         self._span: list[float] = []
         self._changes: list[Event] = []  # change events of candidates the network called none
+        self._decision = decision if decision is not None and decision.vigilant else None
+        self._vigilant: dict[int, Event] = {}  # candidate -> its call at the vigilant point
         self.alignment: Alignment = IDENTITY
 
-    def seen(self, c: Candidate, kind: str, t: float, position_m: float) -> None:
-        """The back end's observer: one closed candidate at odometer ``position_m`` (m)."""
+    def seen(
+        self,
+        c: Candidate,
+        kind: str,
+        t: float,
+        position_m: float,
+        outputs: FloatArray | None = None,
+    ) -> None:
+        """The back end's observer: one closed candidate at odometer ``position_m`` (m), what
+        the default point called it, and the network's ``outputs`` (for the vigilant point)."""
         if not math.isfinite(position_m):
             return  # no odometry: nothing to place on the map
+        if self._decision is not None and outputs is not None:
+            kv, score = self._decision.final(outputs, vigilant=True)
+            if RANK[kv] > RANK[kind]:
+                self._vigilant[c.start] = Event(
+                    t, position_m, kv, score, c.amplitude, candidate=c.start
+                )
         self._by_start[c.start] = len(self._odo)
         self._odo.append(position_m)
         self._peaks.append(peaks_of(c.features, self._set, self._levels))
@@ -112,9 +145,43 @@ class RunMemory:
         if math.isfinite(position_m):
             self._span.append(position_m)
 
+    def _vigilant_at(self, position_m: float, site: Site | None) -> bool:
+        """Whether a candidate at ``position_m`` (m, corrected) is judged vigilantly."""
+        if site is not None:
+            return site.is_defect
+        if self.map.near(position_m, self.rail, SHADOW_M) is not None:
+            return False
+        return self.map.passes_at(position_m) >= VIGILANT_RUNS
+
+    def _with_vigilance(self, events: list[Event]) -> list[Event]:
+        """``events`` with the vigilant calls of their candidates where vigilance applies (a
+        crack called a break, a conclusion of "none" called a defect), and the vigilant calls
+        of candidates the default point let pass."""
+        if not self._vigilant:
+            return events
+        out = []
+        for e in events:
+            v = self._vigilant.pop(e.candidate, None) if e.stage == "final" else None
+            if v is not None and self._vigilant_at(self._place(e), self._site(e)):
+                e = dataclasses.replace(e, kind=v.kind, score=v.score)
+            out.append(e)
+        # What is left was called "none" by the default point and gave no event.
+        for v in self._vigilant.values():
+            if self._vigilant_at(self._place(v), self._site(v)):
+                out.append(v)
+        self._vigilant = {}
+        return sorted(out, key=lambda e: e.t)
+
+    def _place(self, e: Event) -> float:
+        return float(self.alignment.apply(e.position_m))
+
+    def _site(self, e: Event) -> Site | None:
+        return self.map.near(self._place(e), self.rail)
+
     def annotate(self, events: list[Event]) -> list[Event]:
-        """The events with corrected positions and ``known`` / ``change`` (module doc), and
-        the change events of candidates the network called "none" (kind "crack", score 0)."""
+        """The events with corrected positions and ``known`` / ``change`` (module doc), the
+        vigilant calls, and the change events of candidates the network called "none" (kind
+        "crack", score 0)."""
         if self._changes:
             events = sorted(events + self._changes, key=lambda e: e.t)
             self._changes = []
@@ -122,8 +189,8 @@ class RunMemory:
             self._held += events
             return []
         out = []
-        for e in events:
-            pos = float(self.alignment.apply(e.position_m))
+        for e in self._with_vigilance(events):
+            pos = self._place(e)
             i = self._by_start.get(e.candidate)
             if e.stage != "final" or e.kind == "none" or i is None:
                 out.append(dataclasses.replace(e, position_m=pos))

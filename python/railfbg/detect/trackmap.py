@@ -20,7 +20,10 @@ The rules (docs/detection.md, "Track memory"):
   event is reported (``known`` False, ``change`` True; a candidate the network called "none"
   gives an event of kind "crack") and the site becomes a defect site;
 - ``confidence`` says how sure the map is of a site: runs that saw it over runs that passed it,
-  shrunk towards 0 for few runs.
+  shrunk towards 0 for few runs;
+- the map also keeps its *coverage*: how many runs have passed each stretch of the line
+  (:meth:`TrackMap.passes_at`), so that a detector knows where the map has looked and found
+  nothing (railfbg.detect.memory judges a new candidate there at the vigilant operating point).
 
 Files are JSON (format ``railfbg.trackmap``, version 1), written atomically.
 """
@@ -28,6 +31,7 @@ Files are JSON (format ``railfbg.trackmap``, version 1), written atomically.
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import math
 import os
@@ -48,6 +52,10 @@ SOURCES = ("asset", "learned", "defect")
 RAILS = ("left", "right", "")
 DEFECT_KINDS = ("crack", "break")
 MAX_SITES = 5000
+MAX_COVERAGE = 2000
+"""Stretches the coverage keeps (the shortest are merged into a neighbour beyond it)."""
+COVERAGE_STEP_M = 0.1
+"""Span ends are rounded to this (m): runs that start a few cm apart make one stretch."""
 """Default bound on the sites of a map (a 400 km line with a joint every 100 m)."""
 TOLERANCE_M = 1.5
 """Default matching radius (m) after alignment: an event's position error is well under a
@@ -249,6 +257,8 @@ class TrackMap:
         """Runs recorded so far (the run counter of ``Site.first_run``/``last_run``)."""
         self.max_sites = int(max_sites)
         self.tolerance_m = float(tolerance_m)
+        self.coverage: list[tuple[float, float, int]] = []
+        """(from m, to m, runs) stretches of the line the runs have passed, sorted, disjoint."""
 
     def __len__(self) -> int:
         return len(self.sites)
@@ -263,6 +273,7 @@ class TrackMap:
             "max_sites": self.max_sites,
             "tolerance_m": self.tolerance_m,
             "sites": [s.to_dict() for s in self.sites],
+            "coverage": [list(c) for c in self.coverage],
         }
 
     def save(self, path: str | Path) -> None:
@@ -296,15 +307,32 @@ class TrackMap:
         if data.get("version") != VERSION:
             raise TrackMapError(f"{p}: track map version {data.get('version')!r} unsupported")
         try:
-            sites = [Site.from_dict(d) for d in data["sites"]]
-            return cls(
-                sites,
-                runs=int(data["runs"]),
-                max_sites=int(data["max_sites"]),
-                tolerance_m=float(data["tolerance_m"]),
-            )
+            return cls.from_dict(data)
         except (KeyError, TypeError, ValueError) as exc:
             raise TrackMapError(f"{p}: bad track map contents ({exc})") from None
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrackMap:
+        """The map of :meth:`to_dict`'s layout (a file's or a message's contents, the format
+        already checked); a bad field is a KeyError, TypeError or ValueError."""
+        sites = [Site.from_dict(d) for d in data["sites"]]
+        tm = cls(
+            sites,
+            runs=int(data["runs"]),
+            max_sites=int(data["max_sites"]),
+            tolerance_m=float(data["tolerance_m"]),
+        )
+        cover = []
+        for lo, hi, n in data.get("coverage", []):  # maps written before coverage: none
+            a, b, k = float(lo), float(hi), int(n)
+            if not (math.isfinite(a) and math.isfinite(b) and a < b and k > 0):
+                raise ValueError(f"bad coverage stretch {[lo, hi, n]!r}")
+            cover.append((a, b, k))
+        cover.sort()
+        if any(x[1] > y[0] for x, y in itertools.pairwise(cover)):
+            raise ValueError("coverage stretches overlap")
+        tm.coverage = cover
+        return tm
 
     @classmethod
     def from_assets(cls, path: str | Path, **kwargs: Any) -> TrackMap:
@@ -411,6 +439,49 @@ class TrackMap:
     def defects(self) -> list[Site]:
         return [s for s in self.sites if s.is_defect]
 
+    def passes_at(self, position_m: float) -> int:
+        """How many recorded runs passed ``position_m`` (m, the map's frame)."""
+        return int(self._passes(np.array([position_m], dtype=np.float64))[0])
+
+    def _passes(self, x: FloatArray) -> npt.NDArray[np.int64]:
+        if not self.coverage:
+            return np.zeros(x.size, dtype=np.int64)
+        c = np.array(self.coverage, dtype=np.float64)
+        i = np.searchsorted(c[:, 0], x, side="right") - 1
+        inside = (i >= 0) & (x <= c[np.maximum(i, 0), 1])
+        return np.where(inside, c[np.maximum(i, 0), 2], 0).astype(np.int64)
+
+    def _cover(self, lo: float, hi: float) -> None:
+        """One more run passed [lo, hi] (m): the coverage counts it (see :data:`MAX_COVERAGE`)."""
+        step = COVERAGE_STEP_M
+        lo, hi = math.floor(lo / step) * step, math.ceil(hi / step) * step
+        cuts = np.unique(np.array([lo, hi, *(x for c in self.coverage for x in c[:2])]))
+        mids = 0.5 * (cuts[:-1] + cuts[1:])
+        counts = self._passes(mids) + ((mids >= lo) & (mids <= hi))
+        out: list[tuple[float, float, int]] = []
+        for a, b, n in zip(cuts[:-1].tolist(), cuts[1:].tolist(), counts.tolist(), strict=True):
+            if n == 0:
+                continue
+            if out and out[-1][1] == a and out[-1][2] == n:
+                out[-1] = (out[-1][0], b, n)
+            else:
+                out.append((a, b, n))
+        while len(out) > MAX_COVERAGE:
+            # The shortest stretch joins a touching neighbour, counted at the lower of the two
+            # (the map never claims to have looked more often than it did), or is dropped.
+            i = min(range(len(out)), key=lambda k: out[k][1] - out[k][0])
+            touching = [
+                k
+                for k in (i - 1, i + 1)
+                if 0 <= k < len(out) and out[min(i, k)][1] == out[max(i, k)][0]
+            ]
+            if not touching:
+                del out[i]
+                continue
+            a, b = sorted((i, touching[0]))
+            out[a : b + 1] = [(out[a][0], out[b][1], min(out[a][2], out[b][2]))]
+        self.coverage = out
+
     # -- learning --------------------------------------------------------------------------
 
     def observe(
@@ -428,6 +499,7 @@ class TrackMap:
         t = float(now) if now is not None else float("nan")
         if span_m is not None:
             lo, hi = min(span_m), max(span_m)
+            self._cover(lo, hi)
             for s in self.sites:
                 if lo - self.tolerance_m <= s.chainage_m <= hi + self.tolerance_m:
                     s.runs_passed += 1

@@ -31,7 +31,9 @@ import numpy.typing as npt
 from railfbg.detect.backend import RowStream
 from railfbg.detect.calibrate import (
     AlarmBudget,
+    RecallTarget,
     choose_point,
+    choose_vigilant,
     finite_rows,
     fit_calibration,
     zones,
@@ -87,6 +89,8 @@ class TrainConfig:
     and choose the operating points on (0: uncalibrated argmax)."""
     budget: AlarmBudget = field(default_factory=AlarmBudget)
     """The false-alarm rates the operating points are chosen for."""
+    vigilant: RecallTarget | None = field(default_factory=RecallTarget)
+    """The recall the vigilant point (used with a track map) is chosen for; None: no such point."""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -293,8 +297,12 @@ def train_table(table: Table, config: TrainConfig | None = None) -> Detector:
         z = zones(cal)
         y = net.predict(cal.x)
         c = fit_calibration(y, cal.label)
-        point, reached = choose_point(c.probabilities(y), z, cfg.budget)
-        decision = Decision(c, point)
+        pc = c.probabilities(y)
+        point, reached = choose_point(pc, z, cfg.budget)
+        vigilant = None
+        if cfg.vigilant is not None:
+            vigilant, reached["vigilant"] = choose_vigilant(pc, cal, z, cfg.vigilant)
+        decision = Decision(c, point, vigilant)
         manifest["calibration"] = {
             "passes": int(np.unique([r["pass"] for r in cal.runs]).size),
             "rows": int(cal.x.shape[0]),
