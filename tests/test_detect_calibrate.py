@@ -4,12 +4,12 @@ detector itself."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
 
 from railfbg.detect.calibrate import (
+    VIGILANT_BUDGET,
     AlarmBudget,
     Zones,
     _lowest_threshold,
@@ -85,63 +85,10 @@ def test_lowest_threshold_keeps_the_budget_and_no_lower_one_does() -> None:
     assert reached["break_per_100km"] <= budget.break_per_100km
     assert reached["crack_per_1000_features"] <= budget.crack_per_1000_features
     assert 0 < point.break_min <= 1 and 0 < point.crack_min <= 1
-
-
-def _defect_table(p_break: list[float], p_crack: list[float], snr: list[float | None]) -> Any:
-    """A table of one candidate per run: breaks then cracks, each run's variant at ``snr``."""
-    from railfbg.detect.table import Table
-
-    n_b = len(p_break)
-    n = n_b + len(p_crack)
-    variants = [{"snr": s} for s in sorted(set(snr), key=lambda s: -1 if s is None else s)]
-    index = {v["snr"]: i for i, v in enumerate(variants)}
-    runs = [
-        {
-            "pass": r,
-            "variant": index[snr[r]],
-            "items": [{"kind": "break" if r < n_b else "crack", "start": 19.9, "end": 20.1}],
-            "x0": 0.0,
-            "x1": 40.0,
-        }
-        for r in range(n)
-    ]
-    p = np.zeros((n, 3))
-    p[:n_b, 2] = p_break
-    p[n_b:, 1] = p_crack
-    p[:, 0] = 1 - p[:, 1] - p[:, 2]
-    table = Table(
-        np.zeros((n, 1)),
-        np.full((n, 1), np.nan),
-        np.array([2] * n_b + [1] * (n - n_b), dtype=np.int64),
-        np.arange(n, dtype=np.int64),
-        np.zeros(n, dtype=np.int64),
-        np.full(n, 20.0),
-        np.ones(n),
-        runs,
-        {"variants": variants},
-    )
-    return table, p
-
-
-def test_vigilant_point_calls_the_target_share_of_defects_and_no_higher_one_does() -> None:
-    from railfbg.detect.calibrate import RecallTarget, choose_vigilant, zones
-
-    rng = np.random.default_rng(3)
-    pb = rng.uniform(0.005, 0.9, 80).tolist()
-    pc = rng.uniform(0.01, 0.9, 40).tolist()
-    # Ten more breaks at SNR 3: below the target's SNR, they must not pull the threshold down.
-    noisy = [1e-4] * 10
-    snr: list[float | None] = [None] * 40 + [30.0] * 40 + [3.0] * 10 + [10.0] * 40
-    table, p = _defect_table(pb + noisy, pc, snr)
-    target = RecallTarget(breaks=0.95, cracks=0.9, min_snr=10.0)
-    point, cost = choose_vigilant(p, table, zones(table), target)
-    tb, tc = point.break_min, point.crack_min
-    found_b = np.mean(np.array(pb) >= tb)
-    assert found_b >= 0.95 and np.mean(np.array(pb) >= np.nextafter(tb, 2)) < 0.95
-    crack_score = np.where(p[90:, 2] >= tb, 1.0, p[90:, 1])
-    assert np.mean(crack_score >= tc) >= 0.9 and np.mean(crack_score >= np.nextafter(tc, 2)) < 0.9
-    assert cost["target"] == {"breaks": 0.95, "cracks": 0.9, "min_snr": 10.0}
-    assert cost["break_per_100km"] == 0.0  # no plain-track candidates in this table
+    # The vigilant budget leaves the feature passes free: its break threshold is never higher.
+    vpoint, vreached = choose_point(probs, z, VIGILANT_BUDGET)
+    assert vpoint.break_min <= point.break_min
+    assert vreached["break_per_100km"] <= VIGILANT_BUDGET.break_per_100km
 
 
 def test_decision_vigilant_point_round_trips_in_the_model_file(tmp_path: Path) -> None:

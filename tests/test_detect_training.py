@@ -3,6 +3,7 @@ small real simulated corpus."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -262,6 +263,15 @@ def test_table_rows_called_a_defect_are_the_detectors_events(corpus: Path) -> No
     # The table judges like the streamed evaluation on these runs.
     outs = heldout.outcomes(det, tab)
     assert len(outs) == len(tab.runs) and {o.variant for o in outs} == {"white", "sensor"}
+    # With passes held back: calibrated, a default point within the budget, and a vigilant
+    # point (plain-track budget alone) never above it, both in the manifest.
+    cal = train_table(tab, dataclasses.replace(cfg, calibration_share=0.3, n_hidden=3, members=1))
+    d = cal.decision
+    assert d.calibration is not None and d.vigilant is not None
+    assert d.vigilant.break_min <= d.point.break_min
+    reached = cal.meta["calibration"]["final"]
+    assert reached["break_per_1000_features"] <= cfg.budget.break_per_1000_features
+    assert reached["vigilant"]["budget"]["break_per_1000_features"] == 1000.0
 
 
 def test_a_committee_round_trips_and_votes(tmp_path: Path) -> None:

@@ -12,12 +12,10 @@ alarms on the calibration passes within them: the most recall the budget allows.
 decided first (its threshold alone sets its alarms); cracks are then called among what is not a
 break. Both thresholds, the budget and the rates reached are written into the model file.
 
-The vigilant point (:class:`RecallTarget`, :func:`choose_vigilant`) is chosen the other way
-round: for recall, the highest thresholds that still call the stated share of the calibration
-passes' breaks (and then cracks) at a stated SNR or better. It serves only where a track map
-has looked and found nothing (railfbg.detect.memory), where the map, not the threshold, keeps
-the features' alarms away; the single-pass false-alarm rates it would cost without a map are
-written beside it.
+The vigilant point serves only where a track map has looked and found nothing, and at defect
+sites (railfbg.detect.memory): there the map, not the threshold, keeps the features' alarms
+away, so it is chosen the same way on the plain-track budget alone (:data:`VIGILANT_BUDGET`:
+every feature pass may alarm, plain track keeps its 7 + 3 per 100 km).
 """
 
 from __future__ import annotations
@@ -52,17 +50,13 @@ class AlarmBudget:
     crack_per_100km: float = 3.0
 
 
-@dataclass(frozen=True)
-class RecallTarget:
-    """The share of defect passes the vigilant point must call: breaks (called break), then
-    cracks (called crack or break), on passes at SNR ``min_snr`` or better (power ratio; a
-    noise-free pass counts as better). Breaks at issue 15's goal of 99.5 % put the threshold
-    among the few breaks no threshold finds (ones the calibration passes cannot tell from
-    noise), so the target is 97.5 %; cracks at its goal, 95 %."""
-
-    breaks: float = 0.975
-    cracks: float = 0.95
-    min_snr: float = 10.0
+VIGILANT_BUDGET = AlarmBudget(
+    break_per_1000_features=1000.0,
+    break_per_100km=AlarmBudget.break_per_100km,
+    crack_per_1000_features=1000.0,
+    crack_per_100km=AlarmBudget.crack_per_100km,
+)
+"""The vigilant point's budget (module doc): 1000 per 1000 feature passes is no limit."""
 
 
 def fit_calibration(y: npt.ArrayLike, labels: npt.ArrayLike, l2: float = 1e-3) -> Calibration:
@@ -215,65 +209,6 @@ def choose_point(
         "plain_km": round(z.plain_km, 1),
     }
     return OperatingPoint(break_min=tb, crack_min=tc), reached
-
-
-def _recall_threshold(top: FloatArray, share: float) -> float:
-    """The highest threshold t with a share ``share`` of the passes' best scores ``top`` >= t."""
-    if top.size == 0:
-        return 1.0
-    ordered = np.sort(top)
-    # Passes allowed to be missed (a hair of slack: 0.1 * 40 is 3.9999... in floating point).
-    k = min(int(np.floor((1.0 - share) * ordered.size + 1e-9)), ordered.size - 1)
-    return float(np.clip(ordered[k], 1e-6, 1.0))
-
-
-def choose_vigilant(
-    p: FloatArray, table: Table, z: Zones, target: RecallTarget
-) -> tuple[OperatingPoint, dict[str, Any]]:
-    """The vigilant operating point for calibrated probabilities ``p`` float64[n, 3] of a
-    table's candidates (module doc), and what it costs on them without a map."""
-    variants = table.meta.get("variants", [])
-    snr = np.array(
-        [
-            (lambda v: np.inf if v is None else float(v))(
-                variants[r["variant"]].get("snr") if r["variant"] < len(variants) else None
-            )
-            for r in table.runs
-        ]
-    )
-    ok = snr[table.run] >= target.min_snr if table.run.size else np.zeros(0, dtype=bool)
-
-    def best(mask: npt.NDArray[np.bool_], score: FloatArray) -> FloatArray:
-        top = np.full(len(table.runs), -1.0)
-        np.maximum.at(top, table.run[mask], score[mask])
-        return top[np.unique(table.run[mask])]
-
-    tb = _recall_threshold(best((table.label == 2) & ok, p[:, 2]), target.breaks)
-    # A crack pass is found when a crack candidate is called a break or a crack.
-    crack_score = np.where(p[:, 2] >= tb, 1.0, p[:, 1])
-    tc = _recall_threshold(best((table.label == 1) & ok, crack_score), target.cracks)
-    everyone = np.ones(p.shape[0], dtype=bool)
-    fb, pb = _rates(p[:, 2], z, everyone, tb)
-    fc, pc = _rates(p[:, 1], z, p[:, 2] < tb, tc)
-    cost = {
-        "target": asdict(target),
-        "break_per_1000_features": round(fb, 2),
-        "break_per_100km": round(pb, 2),
-        "crack_per_1000_features": round(fc, 2),
-        "crack_per_100km": round(pc, 2),
-    }
-    return OperatingPoint(break_min=tb, crack_min=tc), cost
-
-
-def _rates(
-    scores: FloatArray, z: Zones, eligible: npt.NDArray[np.bool_], t: float
-) -> tuple[float, float]:
-    """Alarms per 1000 feature passes and per 100 km of plain track at threshold ``t``."""
-    hit = eligible & (scores >= t)
-    feat_runs = np.unique(z.feature_run[hit & (z.zone == 1)])
-    f = 1000.0 * feat_runs.size / z.n_feature_runs if z.n_feature_runs else 0.0
-    plain = int(np.sum(hit & (z.zone == 0)))
-    return f, 100.0 * plain / z.plain_km if z.plain_km > 0 else 0.0
 
 
 def finite_rows(x: FloatArray) -> npt.NDArray[np.bool_]:

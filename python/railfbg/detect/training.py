@@ -30,10 +30,9 @@ import numpy.typing as npt
 
 from railfbg.detect.backend import RowStream
 from railfbg.detect.calibrate import (
+    VIGILANT_BUDGET,
     AlarmBudget,
-    RecallTarget,
     choose_point,
-    choose_vigilant,
     finite_rows,
     fit_calibration,
     zones,
@@ -89,8 +88,9 @@ class TrainConfig:
     and choose the operating points on (0: uncalibrated argmax)."""
     budget: AlarmBudget = field(default_factory=AlarmBudget)
     """The false-alarm rates the operating points are chosen for."""
-    vigilant: RecallTarget | None = field(default_factory=RecallTarget)
-    """The recall the vigilant point (used with a track map) is chosen for; None: no such point."""
+    vigilant_budget: AlarmBudget | None = VIGILANT_BUDGET
+    """The budget the vigilant point (used with a track map: railfbg.detect.memory) is chosen
+    for; None: the model has no vigilant point."""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -300,8 +300,8 @@ def train_table(table: Table, config: TrainConfig | None = None) -> Detector:
         pc = c.probabilities(y)
         point, reached = choose_point(pc, z, cfg.budget)
         vigilant = None
-        if cfg.vigilant is not None:
-            vigilant, reached["vigilant"] = choose_vigilant(pc, cal, z, cfg.vigilant)
+        if cfg.vigilant_budget is not None:
+            vigilant, reached["vigilant"] = choose_point(pc, z, cfg.vigilant_budget)
         decision = Decision(c, point, vigilant)
         manifest["calibration"] = {
             "passes": int(np.unique([r["pass"] for r in cal.runs]).size),
