@@ -413,28 +413,34 @@ def test_route_judging_counts_each_alarm_where_it_falls() -> None:
 
 
 def test_coverage_counts_the_runs_over_each_stretch_and_round_trips(tmp_path: Path) -> None:
-    tm = TrackMap()
+    tm = TrackMap([Site(150.0, "left", "frog", "asset"), Site(60.0, "", "bolted_joint", "asset")])
     for span in ((0.0, 100.0), (50.0, 200.0), (-10.0, 20.0)):
-        tm.observe([], span)
-    assert tm.coverage == [
+        tm.observe([], span, rail="left")
+    tm.observe([], (0.0, 200.0), rail="right")  # the car's other side: its own rail's count
+    assert tm.coverage["left"] == [
         (-10.0, 0.0, 1),
         (0.0, 20.0, 2),
         (20.0, 50.0, 1),
         (50.0, 100.0, 2),
         (100.0, 200.0, 1),
     ]
-    assert [tm.passes_at(x) for x in (-5, 10, 30, 75, 150, 250)] == [1, 2, 1, 2, 1, 0]
+    assert [tm.passes_at(x, "left") for x in (-5, 10, 30, 75, 150, 250)] == [1, 2, 1, 2, 1, 0]
+    assert [tm.passes_at(x, "right") for x in (-5, 10, 150)] == [0, 1, 1]
+    assert tm.passes_at(10.0) == 0  # no run of an unknown rail
+    # A site is passed by the runs over its rail; a site of either rail by every run.
+    assert [s.runs_passed for s in tm.sites] == [3, 1]
     tm.save(tmp_path / "m.json")
     assert TrackMap.load(tmp_path / "m.json").coverage == tm.coverage
     # A map written before coverage existed loads with none.
     d = tm.to_dict()
     del d["coverage"]
     (tmp_path / "old.json").write_text(json.dumps(d))
-    assert TrackMap.load(tmp_path / "old.json").coverage == []
-    d["coverage"] = [[0, 10, 1], [5, 20, 1]]
-    (tmp_path / "bad.json").write_text(json.dumps(d))
-    with pytest.raises(TrackMapError, match=r"bad\.json: bad track map contents.*overlap"):
-        TrackMap.load(tmp_path / "bad.json")
+    assert TrackMap.load(tmp_path / "old.json").coverage == {}
+    for bad, what in (({"left": [[0, 10, 1], [5, 20, 1]]}, "overlap"), ({"up": []}, "rail")):
+        d["coverage"] = bad
+        (tmp_path / "bad.json").write_text(json.dumps(d))
+        with pytest.raises(TrackMapError, match=rf"bad\.json: bad track map contents.*{what}"):
+            TrackMap.load(tmp_path / "bad.json")
 
 
 def test_coverage_stays_bounded_and_never_overclaims(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -445,7 +451,7 @@ def test_coverage_stays_bounded_and_never_overclaims(monkeypatch: pytest.MonkeyP
     spans = [(10.0 * k, 10.0 * k + 5.0 + k) for k in range(12)] + [(0.0, 300.0)]
     for lo, hi in spans:
         tm.observe([], (lo, hi))
-    assert len(tm.coverage) <= 8
+    assert len(tm.coverage[""]) <= 8
     xs = np.linspace(-5.0, 305.0, 3101)
     truth = np.array([sum(lo <= x <= hi for lo, hi in spans) for x in xs])
     got = np.array([tm.passes_at(x) for x in xs])

@@ -151,7 +151,7 @@ class RunMemory:
             return site.is_defect
         if self.map.near(position_m, self.rail, SHADOW_M) is not None:
             return False
-        return self.map.passes_at(position_m) >= VIGILANT_RUNS
+        return self.map.passes_at(position_m, self.rail) >= VIGILANT_RUNS
 
     def _with_vigilance(self, events: list[Event]) -> list[Event]:
         """``events`` with the vigilant calls of their candidates where vigilance applies (a
@@ -228,5 +228,5 @@ class RunMemory:
             lo, hi = fix(min(self._span)), fix(max(self._span))
             span = (float(lo), float(hi))
         alarms = [(float(fix(x)), k, self.rail) for x, k in self._alarms]
-        self.map.observe(obs, span, alarms, time.time() if now is None else now)
+        self.map.observe(obs, span, alarms, time.time() if now is None else now, self.rail)
         return held

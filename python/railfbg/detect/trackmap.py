@@ -21,9 +21,10 @@ The rules (docs/detection.md, "Track memory"):
   gives an event of kind "crack") and the site becomes a defect site;
 - ``confidence`` says how sure the map is of a site: runs that saw it over runs that passed it,
   shrunk towards 0 for few runs;
-- the map also keeps its *coverage*: how many runs have passed each stretch of the line
-  (:meth:`TrackMap.passes_at`), so that a detector knows where the map has looked and found
-  nothing (railfbg.detect.memory judges a new candidate there at the vigilant operating point).
+- the map also keeps its *coverage*: how many runs over each rail have passed each stretch of
+  the line (:meth:`TrackMap.passes_at`), so that a detector knows where the map has looked and
+  found nothing (railfbg.detect.memory judges a new candidate there at the vigilant operating
+  point). A run is one axle box's pass: the two sides of a car are two runs, one per rail.
 
 Files are JSON (format ``railfbg.trackmap``, version 1), written atomically.
 """
@@ -257,8 +258,9 @@ class TrackMap:
         """Runs recorded so far (the run counter of ``Site.first_run``/``last_run``)."""
         self.max_sites = int(max_sites)
         self.tolerance_m = float(tolerance_m)
-        self.coverage: list[tuple[float, float, int]] = []
-        """(from m, to m, runs) stretches of the line the runs have passed, sorted, disjoint."""
+        self.coverage: dict[str, list[tuple[float, float, int]]] = {}
+        """Per rail ("" unknown), the (from m, to m, runs) stretches of the line the runs over
+        that rail have passed, sorted, disjoint."""
 
     def __len__(self) -> int:
         return len(self.sites)
@@ -273,7 +275,7 @@ class TrackMap:
             "max_sites": self.max_sites,
             "tolerance_m": self.tolerance_m,
             "sites": [s.to_dict() for s in self.sites],
-            "coverage": [list(c) for c in self.coverage],
+            "coverage": {rail: [list(c) for c in cs] for rail, cs in self.coverage.items()},
         }
 
     def save(self, path: str | Path) -> None:
@@ -322,16 +324,19 @@ class TrackMap:
             max_sites=int(data["max_sites"]),
             tolerance_m=float(data["tolerance_m"]),
         )
-        cover = []
-        for lo, hi, n in data.get("coverage", []):  # maps written before coverage: none
-            a, b, k = float(lo), float(hi), int(n)
-            if not (math.isfinite(a) and math.isfinite(b) and a < b and k > 0):
-                raise ValueError(f"bad coverage stretch {[lo, hi, n]!r}")
-            cover.append((a, b, k))
-        cover.sort()
-        if any(x[1] > y[0] for x, y in itertools.pairwise(cover)):
-            raise ValueError("coverage stretches overlap")
-        tm.coverage = cover
+        for rail, stretches in dict(data.get("coverage", {})).items():  # older maps: none
+            if rail not in RAILS:
+                raise ValueError(f"coverage of an unknown rail {rail!r}")
+            cover = []
+            for lo, hi, n in stretches:
+                a, b, k = float(lo), float(hi), int(n)
+                if not (math.isfinite(a) and math.isfinite(b) and a < b and k > 0):
+                    raise ValueError(f"bad coverage stretch {[lo, hi, n]!r}")
+                cover.append((a, b, k))
+            cover.sort()
+            if any(x[1] > y[0] for x, y in itertools.pairwise(cover)):
+                raise ValueError(f"coverage stretches of rail {rail!r} overlap")
+            tm.coverage[rail] = cover
         return tm
 
     @classmethod
@@ -439,25 +444,28 @@ class TrackMap:
     def defects(self) -> list[Site]:
         return [s for s in self.sites if s.is_defect]
 
-    def passes_at(self, position_m: float) -> int:
-        """How many recorded runs passed ``position_m`` (m, the map's frame)."""
-        return int(self._passes(np.array([position_m], dtype=np.float64))[0])
+    def passes_at(self, position_m: float, rail: str = "") -> int:
+        """How many recorded runs over ``rail`` passed ``position_m`` (m, the map's frame)."""
+        return int(self._passes(np.array([position_m], dtype=np.float64), rail)[0])
 
-    def _passes(self, x: FloatArray) -> npt.NDArray[np.int64]:
-        if not self.coverage:
+    def _passes(self, x: FloatArray, rail: str) -> npt.NDArray[np.int64]:
+        stretches = self.coverage.get(rail)
+        if not stretches:
             return np.zeros(x.size, dtype=np.int64)
-        c = np.array(self.coverage, dtype=np.float64)
+        c = np.array(stretches, dtype=np.float64)
         i = np.searchsorted(c[:, 0], x, side="right") - 1
         inside = (i >= 0) & (x <= c[np.maximum(i, 0), 1])
         return np.where(inside, c[np.maximum(i, 0), 2], 0).astype(np.int64)
 
-    def _cover(self, lo: float, hi: float) -> None:
-        """One more run passed [lo, hi] (m): the coverage counts it (see :data:`MAX_COVERAGE`)."""
+    def _cover(self, lo: float, hi: float, rail: str) -> None:
+        """One more run over ``rail`` passed [lo, hi] (m): the coverage counts it (see
+        :data:`MAX_COVERAGE`)."""
         step = COVERAGE_STEP_M
         lo, hi = math.floor(lo / step) * step, math.ceil(hi / step) * step
-        cuts = np.unique(np.array([lo, hi, *(x for c in self.coverage for x in c[:2])]))
+        old = self.coverage.get(rail, [])
+        cuts = np.unique(np.array([lo, hi, *(x for c in old for x in c[:2])]))
         mids = 0.5 * (cuts[:-1] + cuts[1:])
-        counts = self._passes(mids) + ((mids >= lo) & (mids <= hi))
+        counts = self._passes(mids, rail) + ((mids >= lo) & (mids <= hi))
         out: list[tuple[float, float, int]] = []
         for a, b, n in zip(cuts[:-1].tolist(), cuts[1:].tolist(), counts.tolist(), strict=True):
             if n == 0:
@@ -480,7 +488,7 @@ class TrackMap:
                 continue
             a, b = sorted((i, touching[0]))
             out[a : b + 1] = [(out[a][0], out[b][1], min(out[a][2], out[b][2]))]
-        self.coverage = out
+        self.coverage[rail] = out
 
     # -- learning --------------------------------------------------------------------------
 
@@ -490,18 +498,21 @@ class TrackMap:
         span_m: tuple[float, float] | None,
         alarms: Sequence[tuple[float, str, str]] = (),
         now: float | None = None,
+        rail: str = "",
     ) -> None:
-        """Record one run: every candidate it saw (``observations``, corrected positions), the
-        span it covered (m, for ``runs_passed``) and its ``alarms`` (position m, kind, rail:
-        the events not known), whose sites become defect sites. Then bound the map."""
+        """Record one run over ``rail`` ("" unknown): every candidate it saw
+        (``observations``, corrected positions), the span it covered (m, for the coverage and
+        the ``runs_passed`` of the sites on that rail) and its ``alarms`` (position m, kind,
+        rail: the events not known), whose sites become defect sites. Then bound the map."""
         self.runs += 1
         run = self.runs
         t = float(now) if now is not None else float("nan")
         if span_m is not None:
             lo, hi = min(span_m), max(span_m)
-            self._cover(lo, hi)
+            self._cover(lo, hi, rail)
             for s in self.sites:
-                if lo - self.tolerance_m <= s.chainage_m <= hi + self.tolerance_m:
+                on_rail = not (rail and s.rail and s.rail != rail)
+                if on_rail and lo - self.tolerance_m <= s.chainage_m <= hi + self.tolerance_m:
                     s.runs_passed += 1
         seen: set[int] = set()
         created: set[int] = set()  # sites this run found first: nothing was there before
