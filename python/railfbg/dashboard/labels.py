@@ -1,4 +1,11 @@
-"""Staff labels on sites (inspected / confirmed defect / false alarm), kept beside the alerts.
+"""Staff labels on sites (inspected / confirmed defect / false alarm / known feature /
+repaired), kept beside the alerts.
+
+The last three feed the fleet's track map (docs/dashboard.md, "Marks and the fleet map"): the
+collector folds each new label into the map of its fleet at the label's ``odometer_m`` --
+"false_alarm" and "known_feature" make the place a known feature (``TrackMap.mark_known``),
+"repaired" clears a defect site there (``TrackMap.mark_repaired``); "inspected" and
+"confirmed_defect" change nothing in the map (a confirmed defect is a defect site already).
 
 Labels live in their own table, ``site_labels``, in the collector's SQLite file: one file holds
 the record of what the fleet found and what people made of it, and a backup copies both. The
@@ -25,7 +32,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-STATUSES = ("inspected", "confirmed_defect", "false_alarm")
+STATUSES = ("inspected", "confirmed_defect", "false_alarm", "known_feature", "repaired")
+KNOWN_STATUSES = ("false_alarm", "known_feature")
+"""Marks that say a site is a known feature (the map learns it; the Sites page shows it there)."""
 MAX_NOTE = 500
 MAX_BY = 64
 # Names of who labelled: printable, no control characters (they end up in CSV exports).

@@ -386,7 +386,7 @@ class _Handler(BaseHTTPRequestHandler):
 
     def health(self, args: list[str], params: dict[str, list[str]]) -> None:
         api._only(params, set())
-        seq, count, label_n = self.app.view.version()
+        seq, count, label_n, maps = self.app.view.version()
         self.send_json(
             200,
             {
@@ -394,6 +394,7 @@ class _Handler(BaseHTTPRequestHandler):
                 "alerts": count,
                 "seq": seq,
                 "labels": label_n,
+                "maps": dict(maps),
                 "auth_required": self.app.auth_required,
                 "marking": self.app.marking,
                 "auth_scheme": "basic"
@@ -477,8 +478,16 @@ class _Handler(BaseHTTPRequestHandler):
             end = time.monotonic() + app.config.sse_max_s
 
             def send(counter: int) -> None:
-                seq, count, label_n = feed.version
-                data = json.dumps({"seq": seq, "alerts": count, "labels": label_n, "n": counter})
+                seq, count, label_n, maps = feed.version
+                data = json.dumps(
+                    {
+                        "seq": seq,
+                        "alerts": count,
+                        "labels": label_n,
+                        "maps": dict(maps),
+                        "n": counter,
+                    }
+                )
                 self.wfile.write(f"retry: 2000\nevent: change\ndata: {data}\n\n".encode())
                 self.wfile.flush()
 

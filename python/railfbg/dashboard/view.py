@@ -17,6 +17,11 @@ Identity (docs/alerts.md): an alert is its (fleet, vehicle, id), not its id, sin
 send the same id. The snapshot keys everything by the ``fleet/vehicle/id`` ref
 (:class:`~railfbg.alerts.identity.AlertKey`); ``by_id`` lists the alerts sharing each bare id, for
 the old id-only routes.
+
+Track memory (docs/dashboard.md, "Known features"): the snapshot also holds each fleet's map
+from the ``fleet_maps`` table (railfbg.dashboard.fleetmap) and puts every site on the defect or
+the known side. The snapshot is rebuilt when alerts, labels or a map's version change; only a
+change of the alerts regroups the sites, and a map is parsed again only when its version moved.
 """
 
 from __future__ import annotations
@@ -31,7 +36,19 @@ from typing import Any
 from railfbg.alerts.identity import AlertKey
 from railfbg.alerts.schema import Alert, Excerpt, Position, alert_from_dict
 from railfbg.alerts.sites import Site, conclusions, group_sites
+from railfbg.dashboard.fleetmap import (
+    DEFECT,
+    FleetMapView,
+    MapCache,
+    MapSite,
+    Side,
+    fleet_map_versions,
+    side_of,
+)
 from railfbg.dashboard.labels import Label, LabelStore
+
+MapVersions = tuple[tuple[str, int], ...]
+"""(fleet, map version) of every fleet map, by fleet: changes when any map does."""
 
 _COLUMNS = (
     "rowid, id, fleet, vehicle, side, kind, score, detected_ns, odometer_m, lat_deg, lon_deg, "
@@ -108,6 +125,8 @@ class SiteView:
     site: Site
     vehicle_names: list[str]
     label: Label | None = None
+    side: Side = DEFECT
+    """Defect or known feature (railfbg.dashboard.fleetmap.side_of)."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (times UTC ns, positions m / degrees)."""
@@ -130,6 +149,7 @@ class SiteView:
             "alert_ids": s.alert_ids,
             "alert_keys": s.alert_keys,
             "label": None if self.label is None else self.label.to_dict(),
+            **self.side.to_dict(),
         }
 
 
@@ -149,6 +169,13 @@ class Snapshot:
     revised_by: dict[str, str] = field(default_factory=dict)  # alert ref -> ref concluding it
     seq: int = 0  # newest alert rowid included
     label_n: int = 0  # newest label included
+    maps: dict[str, FleetMapView] = field(default_factory=dict)  # fleet -> its map
+    map_versions: MapVersions = ()
+    # Every fleet's known features (benign map sites, by fleet then chainage), each with the
+    # site_ids of the alert sites on the known side that lie on it.
+    features: list[tuple[MapSite, list[str]]] = field(default_factory=list)
+    # Defect sites of the maps that no alert site lies on (e.g. alerts pruned from the file).
+    map_defects: list[MapSite] = field(default_factory=list)
 
 
 class FleetView:
@@ -181,6 +208,7 @@ class FleetView:
         self._build_lock = threading.Lock()  # one snapshot rebuild at a time
         self._snap = Snapshot()
         self._alert_count = 0
+        self._maps = MapCache(str(self.path))
 
     def _lifecycle_columns(self) -> str:
         have = {str(r[1]) for r in self._db.execute("PRAGMA table_info(alerts)")}
@@ -192,14 +220,16 @@ class FleetView:
             self._db.close()
         self.labels.close()
 
-    def version(self) -> tuple[int, int, int]:
-        """(newest alert rowid, alert count, newest label number): changes when anything does.
+    def version(self) -> tuple[int, int, int, MapVersions]:
+        """(newest alert rowid, alert count, newest label number, map versions): changes when
+        anything does.
 
         The count is there because a rowid alone would miss a deletion followed by an insert.
         """
         with self._lock:
             seq, count = self._db.execute("SELECT MAX(rowid), COUNT(*) FROM alerts").fetchone()
-        return int(seq or 0), int(count), self.labels.latest_n()
+            maps = tuple(fleet_map_versions(self._db).items())
+        return int(seq or 0), int(count), self.labels.latest_n(), maps
 
     def snapshot(self) -> Snapshot:
         """The current snapshot, refreshed first if the store changed since the last one.
@@ -211,11 +241,21 @@ class FleetView:
             return self._refresh()
 
     def _refresh(self) -> Snapshot:
-        seq, count, label_n = self.version()
+        seq, count, label_n, map_versions = self.version()
         with self._lock:
             snap = self._snap
-            if seq == snap.seq and count == self._alert_count and label_n == snap.label_n:
+            same_alerts = seq == snap.seq and count == self._alert_count
+            if same_alerts and label_n == snap.label_n and map_versions == snap.map_versions:
                 return snap
+            maps = self._maps.refresh(self._db, dict(map_versions))
+            if same_alerts:
+                # Only a mark or a map changed: the sites stay grouped as they were.
+                grouped = [v.site for v in snap.sites]
+                new = self._build(
+                    snap.rows, snap.lights, seq, label_n, maps, map_versions, grouped, snap
+                )
+                self._snap = new
+                return new
             rows, lights = list(snap.rows), list(snap.lights)
             if count != len(rows) + self._new_rows(snap.seq, seq):
                 # Rows went away (someone pruned the file): start over rather than guess.
@@ -234,7 +274,7 @@ class FleetView:
         rows.extend(added)
         # Building an Alert costs more than grouping it: only the new rows get one.
         lights.extend(r.light_alert() for r in added)
-        new = self._build(rows, lights, seq, label_n)
+        new = self._build(rows, lights, seq, label_n, maps, map_versions)
         with self._lock:
             self._snap = new
             self._alert_count = len(rows)
@@ -246,13 +286,29 @@ class FleetView:
         ).fetchone()
         return int(row[0])
 
-    def _build(self, rows: list[AlertRow], lights: list[Alert], seq: int, label_n: int) -> Snapshot:
-        by_key = {r.ref: r for r in rows}
-        by_id: dict[str, list[AlertRow]] = {}
-        for r in rows:
-            by_id.setdefault(r.id, []).append(r)
-        revised_by = {k.ref: v.ref for k, v in conclusions(lights).items()}
-        grouped = group_sites(lights, radius_m=self.site_radius_m)
+    def _build(
+        self,
+        rows: list[AlertRow],
+        lights: list[Alert],
+        seq: int,
+        label_n: int,
+        maps: dict[str, FleetMapView],
+        map_versions: MapVersions,
+        grouped: list[Site] | None = None,
+        same: Snapshot | None = None,
+    ) -> Snapshot:
+        """A snapshot of ``rows``; ``grouped`` and ``same`` (the snapshot whose alerts these
+        are) save regrouping when only labels or maps changed."""
+        if same is not None:
+            by_key, by_id, revised_by = same.by_key, same.by_id, same.revised_by
+        else:
+            by_key = {r.ref: r for r in rows}
+            by_id = {}
+            for r in rows:
+                by_id.setdefault(r.id, []).append(r)
+            revised_by = {k.ref: v.ref for k, v in conclusions(lights).items()}
+        if grouped is None:
+            grouped = group_sites(lights, radius_m=self.site_radius_m)
         # Latest label per anchor alert ref; a site takes the newest among its alerts' anchors.
         latest: dict[str, Label] = {}
         for lab in reversed(self.labels.all()):
@@ -261,10 +317,10 @@ class FleetView:
                 # Written before alerts were keyed per car: the anchor is a bare id. It stands
                 # for the one alert of the label's fleet with that id; if two cars of the fleet
                 # sent it, which one was meant is unknown, and the label is left unattached.
-                same = [r for r in by_id.get(anchor, []) if r.fleet == lab.fleet]
-                if len(same) != 1:
+                alike = [r for r in by_id.get(anchor, []) if r.fleet == lab.fleet]
+                if len(alike) != 1:
                     continue
-                anchor = same[0].ref
+                anchor = alike[0].ref
             latest[anchor] = lab
         sites: list[SiteView] = []
         site_of: dict[str, SiteView] = {}
@@ -279,20 +335,29 @@ class FleetView:
                 if r.revises and revised_by.get(f"{r.fleet}/{r.vehicle}/{r.revises}") == r.ref
             ]
             found = [latest[k] for k in anchors if k in latest]
+            label = max(found, key=lambda lab: lab.n) if found else None
             view = SiteView(
                 site_id=first.ref,
                 site=s,
                 vehicle_names=sorted({r.vehicle for r in members}),
-                label=max(found, key=lambda lab: lab.n) if found else None,
+                label=label,
+                side=side_of(
+                    s.odometer_m, None if label is None else label.status, maps.get(s.fleet)
+                ),
             )
             sites.append(view)
             for k in s.alert_keys:
                 site_of[k] = view
+        features, map_defects = _map_sides(sites, maps)
         return Snapshot(
             rows=rows,
             lights=lights,
             # Newest detection first; ties (one block's events) by insertion, newest first.
-            newest=sorted(rows, key=lambda r: (r.detected_ns, r.seq), reverse=True),
+            newest=(
+                same.newest
+                if same is not None
+                else sorted(rows, key=lambda r: (r.detected_ns, r.seq), reverse=True)
+            ),
             by_key=by_key,
             by_id=by_id,
             sites=sites,
@@ -302,6 +367,10 @@ class FleetView:
             revised_by=revised_by,
             seq=seq,
             label_n=label_n,
+            maps=maps,
+            map_versions=map_versions,
+            features=features,
+            map_defects=map_defects,
         )
 
     def alert(self, key: AlertKey) -> tuple[AlertRow, Alert] | None:
@@ -318,3 +387,22 @@ class FleetView:
         if found is None:
             return None
         return row, alert_from_dict(json.loads(found[0]), stored=True)
+
+
+def _map_sides(
+    sites: list[SiteView], maps: dict[str, FleetMapView]
+) -> tuple[list[tuple[MapSite, list[str]]], list[MapSite]]:
+    """The maps' known features, each with the known alert sites lying on it, and the maps'
+    defect sites that no alert site lies on."""
+    on: dict[int, list[str]] = {}
+    hit: set[int] = set()
+    for v in sites:
+        m = v.side.map_site
+        if m is None:
+            continue
+        if v.side.side == "known" and m.origin != "defect":
+            on.setdefault(id(m), []).append(v.site_id)
+        hit.add(id(m))
+    features = [(m, on.get(id(m), [])) for f in sorted(maps) for m in maps[f].benign]
+    defects = [m for f in sorted(maps) for m in maps[f].defects if id(m) not in hit]
+    return features, defects

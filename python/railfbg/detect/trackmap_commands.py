@@ -1,5 +1,6 @@
-"""``railfbg trackmap`` (import an asset register, show, export, diff, mark a map) and
-``railfbg evaluate-routes`` (the route evaluation of railfbg.detect.routes)."""
+"""``railfbg trackmap`` (import an asset register, show, export, diff, mark a map: map files,
+or a fleet's map in the collector's SQLite file) and ``railfbg evaluate-routes`` (the route
+evaluation of railfbg.detect.routes)."""
 
 from __future__ import annotations
 
@@ -7,8 +8,15 @@ import argparse
 import csv
 import io
 import json
+import re
+import sqlite3
+import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from railfbg.detect.trackmap import TrackMap
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -19,24 +27,45 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         description="Track maps (railfbg.detect.TrackMap, JSON): the sites of a line.",
     )
     ops = tm.add_subparsers(dest="op", metavar="OP", required=True)
-    imp = ops.add_parser("import", help="a map from an asset register (CSV chainage_m,kind[,rail])")
+    imp = ops.add_parser(
+        "import",
+        help="a map from an asset register (CSV chainage_m,kind[,rail]), to a file or a fleet",
+        description=(
+            "Write the asset register as a map file (-o), or merge it into a fleet's map in "
+            "the collector's SQLite file (--db --fleet: learned and defect sites are kept, "
+            "the map's version goes up by one)."
+        ),
+    )
     imp.add_argument("assets", type=Path)
-    imp.add_argument("-o", "--output", type=Path, required=True, help="map file to write")
+    imp.add_argument("-o", "--output", type=Path, default=None, help="map file to write")
+    _db_options(imp)
+    imp.add_argument(
+        "--create", action="store_true", help="with --db: start the map of a fleet that has none"
+    )
     imp.add_argument("--max-sites", type=int, default=None, help="bound on the map's sites")
     imp.set_defaults(handler=_import)
-    show = ops.add_parser("show", help="print a map's sites as a table")
-    show.add_argument("map", type=Path)
+    show = ops.add_parser("show", help="print a map's sites as a table (a file or a fleet's)")
+    show.add_argument("map", type=Path, nargs="?", default=None)
+    _db_options(show)
     show.set_defaults(handler=_show)
     exp = ops.add_parser("export", help="write a map's sites as CSV or JSON")
-    exp.add_argument("map", type=Path)
+    exp.add_argument("map", type=Path, nargs="?", default=None)
+    _db_options(exp)
     exp.add_argument("-o", "--output", type=Path, default=None, help="file (default: stdout)")
     exp.add_argument(
         "--format", choices=("csv", "json"), default=None, help="default: from the suffix, else csv"
     )
     exp.set_defaults(handler=_export)
-    diff = ops.add_parser("diff", help="sites added, removed or changed from map A to map B")
-    diff.add_argument("a", type=Path)
-    diff.add_argument("b", type=Path)
+    diff = ops.add_parser(
+        "diff",
+        help="sites added, removed or changed from map A to map B",
+        description=(
+            "diff A B: from map file A to map file B; diff --db DB --fleet F B: from the "
+            "fleet's map to map file B."
+        ),
+    )
+    diff.add_argument("maps", type=Path, nargs="+", metavar="MAP")
+    _db_options(diff)
     diff.set_defaults(handler=_diff)
     mark = ops.add_parser("mark", help="mark a site known (false alarm, feature) or repaired")
     mark.add_argument("map", type=Path)
@@ -64,7 +93,239 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     ev.set_defaults(handler=_evaluate_routes)
 
 
-def _load(path: Path) -> Any:
+def _db_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--db", type=Path, default=None, help="the collector's SQLite file (railfbg collect --db)"
+    )
+    p.add_argument("--fleet", default=None, help="with --db: the fleet whose map to use")
+
+
+# -- fleet maps in the collector's file -------------------------------------------------------
+#
+# The collector keeps each fleet's map in its SQLite file, table fleet_maps (the wayside
+# contract, docs/detection.md "Track memory"): one row per fleet, its version +1 at every
+# change, the map as json.dumps(TrackMap.to_dict()). The collector creates and writes the
+# table; this command (an operator importing an asset register) and the dashboard (reading)
+# follow the same rules. The helpers live here, beside the command, and the dashboard imports
+# them (railfbg.detect may not import the wayside's packages).
+
+FLEET_MAPS_SCHEMA = """
+CREATE TABLE IF NOT EXISTS fleet_maps (
+    fleet TEXT PRIMARY KEY,
+    version INTEGER NOT NULL,
+    updated_ns INTEGER NOT NULL,
+    map_json TEXT NOT NULL
+)
+"""
+_FLEET = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+
+
+@dataclass(frozen=True)
+class FleetMap:
+    """A fleet's row of ``fleet_maps``: ``version`` (+1 at every change), ``updated_ns`` (UTC
+    ns of the last change) and the map."""
+
+    fleet: str
+    version: int
+    updated_ns: int
+    map: TrackMap
+
+
+def map_from_dict(data: Any, where: str) -> TrackMap:
+    """A :class:`TrackMap` from ``TrackMap.to_dict()``'s layout (what :meth:`TrackMap.load`
+    reads from a file); anything else is a :class:`TrackMapError` starting with ``where``."""
+    from railfbg.detect.trackmap import FORMAT, VERSION, Site, TrackMap, TrackMapError
+
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise TrackMapError(f"{where}: not a track map (format is not {FORMAT!r})")
+    if data.get("version") != VERSION:
+        raise TrackMapError(f"{where}: track map version {data.get('version')!r} unsupported")
+    try:
+        sites = [Site.from_dict(d) for d in data["sites"]]
+        return TrackMap(
+            sites,
+            runs=int(data["runs"]),
+            max_sites=int(data["max_sites"]),
+            tolerance_m=float(data["tolerance_m"]),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise TrackMapError(f"{where}: bad track map contents ({exc})") from None
+
+
+def fleet_map_versions(db: sqlite3.Connection) -> dict[str, int]:
+    """fleet -> version of every row of ``fleet_maps`` ({} when the table is absent)."""
+    try:
+        rows = db.execute("SELECT fleet, version FROM fleet_maps ORDER BY fleet").fetchall()
+    except sqlite3.OperationalError as exc:
+        if "no such table" in str(exc):
+            return {}
+        raise
+    return {str(f): int(v) for f, v in rows}
+
+
+def read_fleet_map(db: sqlite3.Connection, fleet: str, where: str) -> FleetMap | None:
+    """The fleet's map, or None when the table or the fleet's row is absent (no map yet). A
+    row that does not hold a map is a :class:`TrackMapError` naming ``where`` and the fleet."""
+    from railfbg.detect.trackmap import TrackMapError
+
+    try:
+        row = db.execute(
+            "SELECT version, updated_ns, map_json FROM fleet_maps WHERE fleet = ?", (fleet,)
+        ).fetchone()
+    except sqlite3.OperationalError as exc:
+        if "no such table" in str(exc):
+            return None
+        raise
+    if row is None:
+        return None
+    at = f"{where}: fleet {fleet!r} map"
+    try:
+        data = json.loads(row[2])
+    except (TypeError, ValueError) as exc:
+        raise TrackMapError(f"{at}: not JSON ({exc})") from None
+    return FleetMap(fleet, int(row[0]), int(row[1]), map_from_dict(data, at))
+
+
+def _open_db(path: Path, write: bool) -> sqlite3.Connection:
+    """The collector's file, opened without creating it; CommandError names what is wrong."""
+    from railfbg.errors import CommandError
+
+    if not path.is_file():
+        raise CommandError(f"{path}: no such collector file (railfbg collect --db creates it)")
+    mode = "rw" if write else "ro"
+    try:
+        db = sqlite3.connect(
+            path.resolve().as_uri() + f"?mode={mode}", uri=True, isolation_level=None
+        )
+        db.execute("PRAGMA busy_timeout=5000")
+        tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    except sqlite3.Error as exc:
+        raise CommandError(f"{path}: not a collector file ({exc})") from None
+    if "alerts" not in tables:
+        db.close()
+        raise CommandError(f"{path}: not a collector file (no alerts table)")
+    return db
+
+
+def _fleet_of(args: argparse.Namespace) -> str:
+    from railfbg.errors import UsageError
+
+    if args.fleet is None:
+        raise UsageError("--db needs --fleet NAME")
+    if not _FLEET.match(args.fleet):
+        raise UsageError(f"--fleet {args.fleet!r} must be 1-64 characters of A-Z a-z 0-9 _ . -")
+    return str(args.fleet)
+
+
+def _no_map(path: Path, db: sqlite3.Connection, fleet: str) -> str:
+    have = sorted(fleet_map_versions(db))
+    return f"{path}: fleet {fleet!r} has no map (" + (
+        f"maps of: {', '.join(have)})" if have else "no fleet has one yet)"
+    )
+
+
+def _load_fleet(path: Path, fleet: str) -> FleetMap:
+    from railfbg.detect.trackmap import TrackMapError
+    from railfbg.errors import CommandError
+
+    db = _open_db(path, write=False)
+    try:
+        found = read_fleet_map(db, fleet, str(path))
+        if found is None:
+            raise CommandError(_no_map(path, db, fleet))
+        return found
+    except TrackMapError as exc:
+        raise CommandError(str(exc)) from None
+    except sqlite3.Error as exc:
+        raise CommandError(f"{path}: {exc}") from None
+    finally:
+        db.close()
+
+
+def merge_assets(tm: TrackMap, assets: TrackMap) -> dict[str, int]:
+    """Merge an asset register's sites into ``tm`` (in place) and count what happened: a site
+    with nothing of ``tm`` within its tolerance is ``added``; a learned benign site there
+    becomes the asset (``promoted``: its signature and runs are kept, its kind is the
+    register's); an asset there takes the register's kind (``updated``, or ``unchanged``); a
+    defect site stays a defect and will be the asset again when repaired (``defect``)."""
+    counts = dict.fromkeys(("added", "promoted", "updated", "unchanged", "defect"), 0)
+    for a in assets.sites:
+        s = tm.near(a.chainage_m, a.rail)
+        if s is None:
+            tm.sites.append(a)
+            counts["added"] += 1
+            continue
+        if not s.rail:
+            s.rail = a.rail
+        if s.is_defect:
+            # What it was before the defect: the repaired site comes back as this asset.
+            s.was = a.kind
+            counts["defect"] += 1
+        elif s.source == "learned":
+            s.source, s.kind = "asset", a.kind
+            counts["promoted"] += 1
+        elif s.kind != a.kind:
+            s.kind = a.kind
+            counts["updated"] += 1
+        else:
+            counts["unchanged"] += 1
+    tm.sites.sort(key=lambda x: x.chainage_m)
+    return counts
+
+
+def import_into_fleet(
+    path: Path, fleet: str, assets: TrackMap, *, create: bool = False, max_sites: int | None = None
+) -> tuple[FleetMap, dict[str, int]]:
+    """Merge ``assets`` into ``fleet``'s map in the collector file ``path``, in one
+    transaction (the row's version +1, ``updated_ns`` now), as the collector writes it.
+    A fleet without a map is an error unless ``create``."""
+    from railfbg.detect.trackmap import TrackMap, TrackMapError
+    from railfbg.errors import CommandError, UsageError
+
+    db = _open_db(path, write=True)
+    try:
+        db.execute("BEGIN IMMEDIATE")  # the collector may write the row meanwhile: take the lock
+        db.execute(FLEET_MAPS_SCHEMA)
+        old = read_fleet_map(db, fleet, str(path))
+        if old is None and not create:
+            raise CommandError(_no_map(path, db, fleet) + "; --create starts one")
+        tm = TrackMap() if old is None else old.map
+        if max_sites is not None:
+            if max_sites < 1:
+                raise UsageError(f"--max-sites must be >= 1, got {max_sites}")
+            tm.max_sites = max_sites
+        counts = merge_assets(tm, assets)
+        if len(tm) > tm.max_sites:
+            raise UsageError(
+                f"{path}: fleet {fleet!r} map would hold {len(tm)} sites > max_sites "
+                f"{tm.max_sites} (raise it with --max-sites)"
+            )
+        version = 1 if old is None else old.version + 1
+        now = time.time_ns()
+        db.execute(
+            "INSERT INTO fleet_maps(fleet, version, updated_ns, map_json) VALUES (?, ?, ?, ?) "
+            "ON CONFLICT(fleet) DO UPDATE SET version = excluded.version, "
+            "updated_ns = excluded.updated_ns, map_json = excluded.map_json",
+            (fleet, version, now, json.dumps(tm.to_dict())),
+        )
+        db.execute("COMMIT")
+        return FleetMap(fleet, version, now, tm), counts
+    except TrackMapError as exc:
+        raise CommandError(str(exc)) from None
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    except sqlite3.Error as exc:
+        raise CommandError(f"{path}: {exc}") from None
+    finally:
+        if db.in_transaction:
+            db.execute("ROLLBACK")
+        db.close()
+
+
+# -- the operations ---------------------------------------------------------------------------
+
+
+def _load(path: Path) -> TrackMap:
     from railfbg.detect.trackmap import TrackMap, TrackMapError
     from railfbg.errors import CommandError
 
@@ -74,10 +335,32 @@ def _load(path: Path) -> Any:
         raise CommandError(str(exc)) from None
 
 
+def _source(args: argparse.Namespace, path: Path | None) -> tuple[TrackMap, str]:
+    """The map an operation reads (a file, or ``--db --fleet``) and how to name it."""
+    from railfbg.errors import UsageError
+
+    if args.db is None:
+        if args.fleet is not None:
+            raise UsageError("--fleet needs --db COLLECTOR.sqlite")
+        if path is None:
+            raise UsageError("give a map file, or --db COLLECTOR.sqlite --fleet NAME")
+        return _load(path), str(path)
+    if path is not None:
+        raise UsageError(f"give a map file ({path}) or --db, not both")
+    fleet = _fleet_of(args)
+    found = _load_fleet(args.db, fleet)
+    return found.map, f"{args.db} fleet {fleet} (version {found.version})"
+
+
 def _import(args: argparse.Namespace) -> int:
     from railfbg.detect.trackmap import TrackMap, TrackMapError
     from railfbg.errors import CommandError, UsageError
 
+    if (args.output is None) == (args.db is None):
+        raise UsageError("give -o MAP.json or --db COLLECTOR.sqlite --fleet NAME (one of them)")
+    if args.db is None and (args.fleet is not None or args.create):
+        raise UsageError("--fleet and --create go with --db")
+    fleet = None if args.db is None else _fleet_of(args)
     kwargs = {} if args.max_sites is None else {"max_sites": args.max_sites}
     try:
         tm = TrackMap.from_assets(args.assets, **kwargs)
@@ -85,6 +368,16 @@ def _import(args: argparse.Namespace) -> int:
         raise CommandError(str(exc)) from None
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    if fleet is not None:
+        found, counts = import_into_fleet(
+            args.db, fleet, tm, create=args.create, max_sites=args.max_sites
+        )
+        said = ", ".join(f"{v} {k}" for k, v in counts.items() if v)
+        print(
+            f"{args.db}: fleet {fleet} map version {found.version}, {len(found.map)} sites "
+            f"({len(tm)} from {args.assets}: {said or 'none'})"
+        )
+        return 0
     try:
         tm.save(args.output)
     except OSError as exc:
@@ -96,7 +389,7 @@ def _import(args: argparse.Namespace) -> int:
 COLUMNS = ("chainage_m", "rail", "kind", "source", "runs_seen", "runs_passed", "confidence")
 
 
-def _rows(tm: Any) -> list[dict[str, Any]]:
+def _rows(tm: TrackMap) -> list[dict[str, Any]]:
     out = []
     for s in tm.sites:
         d = s.to_dict()
@@ -108,8 +401,8 @@ def _rows(tm: Any) -> list[dict[str, Any]]:
 
 
 def _show(args: argparse.Namespace) -> int:
-    tm = _load(args.map)
-    print(f"{args.map}: {len(tm)} sites, {tm.runs} runs, {len(tm.defects())} defect sites")
+    tm, name = _source(args, args.map)
+    print(f"{name}: {len(tm)} sites, {tm.runs} runs, {len(tm.defects())} defect sites")
     head = [*COLUMNS, "peak_log10_g"]
     print("  ".join(f"{h:>11}" for h in head))
     for d in _rows(tm):
@@ -130,7 +423,7 @@ def _show(args: argparse.Namespace) -> int:
 def _export(args: argparse.Namespace) -> int:
     from railfbg.errors import CommandError
 
-    tm = _load(args.map)
+    tm, _ = _source(args, args.map)
     fmt = args.format or ("json" if args.output and args.output.suffix == ".json" else "csv")
     rows = _rows(tm)
     if fmt == "json":
@@ -156,7 +449,7 @@ def _export(args: argparse.Namespace) -> int:
     return 0
 
 
-def diff_maps(a: Any, b: Any) -> list[tuple[str, float, str]]:
+def diff_maps(a: TrackMap, b: TrackMap) -> list[tuple[str, float, str]]:
     """(what, chainage m, detail) for every site added ("+"), removed ("-") or changed ("~",
     kind or source) from map ``a`` to map ``b``, sites matched within ``b``'s tolerance."""
     out = []
@@ -176,11 +469,19 @@ def diff_maps(a: Any, b: Any) -> list[tuple[str, float, str]]:
 
 
 def _diff(args: argparse.Namespace) -> int:
-    a, b = _load(args.a), _load(args.b)
+    from railfbg.errors import UsageError
+
+    want = 1 if args.db is not None else 2
+    if len(args.maps) != want:
+        raise UsageError(
+            f"diff A B takes two map files; diff --db DB --fleet F B one (got {len(args.maps)})"
+        )
+    a, name_a = _source(args, None if args.db is not None else args.maps[0])
+    b, name_b = _load(args.maps[-1]), str(args.maps[-1])
     rows = diff_maps(a, b)
     for what, pos, detail in rows:
         print(f"{what} {pos:10.2f}  {detail}")
-    print(f"{len(rows)} differences ({args.a} -> {args.b})")
+    print(f"{len(rows)} differences ({name_a} -> {name_b})")
     return 0
 
 
@@ -191,11 +492,12 @@ def _mark(args: argparse.Namespace) -> int:
     if args.what == "known":
         s = tm.mark_known(args.chainage_m, args.rail)
     else:
-        s = tm.mark_repaired(args.chainage_m, args.rail)
-        if s is None:
+        cleared = tm.mark_repaired(args.chainage_m, args.rail)
+        if cleared is None:
             raise CommandError(
                 f"{args.map}: no defect site within {tm.tolerance_m} m of {args.chainage_m} m"
             )
+        s = cleared
     tm.save(args.map)
     print(f"{args.map}: site at {s.chainage_m:.2f} m marked {args.what}")
     return 0
