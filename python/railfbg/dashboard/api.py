@@ -23,6 +23,7 @@ from typing import Any
 
 from railfbg.alerts.bounds import KINDS, STAGES
 from railfbg.alerts.history import HistoryFilter
+from railfbg.dashboard.fleetmap import ORIGINS
 from railfbg.dashboard.labels import STATUSES, validate_label
 from railfbg.dashboard.view import AlertRow, FleetView, SiteView, Snapshot
 from railfbg.errors import RailfbgError
@@ -32,6 +33,9 @@ DEFAULT_LIMIT = 100
 MAX_BODY_BYTES = 16 * 1024
 _SEGMENT = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 LABEL_FILTERS = (*STATUSES, "none")
+SITE_SIDES = ("defect", "known")
+MAX_FEATURES = 10_000
+DEFAULT_FEATURES = 1000
 
 
 class ApiError(RailfbgError):
@@ -237,13 +241,16 @@ def list_alerts(snap: Snapshot, params: Mapping[str, list[str]]) -> dict[str, An
 
 
 def list_sites(snap: Snapshot, params: Mapping[str, list[str]]) -> dict[str, Any]:
-    """``GET /api/sites``: by fleet, then position along the line."""
-    _only(params, {"fleet", "vehicle", "kind", "confirmed", "label"})
+    """``GET /api/sites``: by fleet, then position along the line. ``side`` keeps the defect
+    sites or the known features only (docs/dashboard.md); the answer also has the fleet maps'
+    summaries and the maps' defect sites that no alert site lies on."""
+    _only(params, {"fleet", "vehicle", "kind", "confirmed", "label", "side"})
     fleet = _segment(params, "fleet")
     vehicle = _segment(params, "vehicle")
     kind = _choice(params, "kind", KINDS)
     confirmed = _bool(params, "confirmed")
     label = _choice(params, "label", LABEL_FILTERS)
+    side = _choice(params, "side", SITE_SIDES)
     out = []
     for v in snap.sites:
         if fleet is not None and v.site.fleet != fleet:
@@ -256,8 +263,65 @@ def list_sites(snap: Snapshot, params: Mapping[str, list[str]]) -> dict[str, Any
             continue
         if label is not None and (v.label.status if v.label else "none") != label:
             continue
+        if side is not None and v.side.side != side:
+            continue
         out.append(v.to_dict())
-    return {"seq": snap.seq, "total": len(snap.sites), "sites": out}
+    # Map-only defect sites have no alerts, vehicles or marks: only fleet and kind apply.
+    plain = vehicle is None and confirmed is None and label is None and side != "known"
+    map_defects = [
+        m.to_dict()
+        for m in snap.map_defects
+        if plain and (fleet is None or m.fleet == fleet) and (kind is None or m.kind == kind)
+    ]
+    return {
+        "seq": snap.seq,
+        "total": len(snap.sites),
+        "sites": out,
+        "maps": _maps(snap, fleet),
+        "map_defects": map_defects,
+    }
+
+
+def _maps(snap: Snapshot, fleet: str | None) -> list[dict[str, Any]]:
+    return [m.summary() for f, m in sorted(snap.maps.items()) if fleet is None or f == fleet]
+
+
+def list_features(snap: Snapshot, params: Mapping[str, list[str]]) -> dict[str, Any]:
+    """``GET /api/features``: the known features of the fleet maps (assets, learned, marked),
+    by fleet and chainage, each with ``alert_sites`` (the site_ids of the alert sites shown as
+    known because they lie on it)."""
+    _only(params, {"fleet", "source", "kind", "from_m", "to_m", "limit"})
+    fleet = _segment(params, "fleet")
+    source = _choice(params, "source", ORIGINS)
+    kind = _one(params, "kind")  # an asset register's kind: any name, compared exactly
+    if kind is not None and len(kind) > 64:
+        raise ApiError(400, "parameter kind must be at most 64 characters")
+    from_m, to_m = _float(params, "from_m"), _float(params, "to_m")
+    if from_m is not None and to_m is not None and from_m > to_m:
+        raise ApiError(400, f"from_m={from_m} is beyond to_m={to_m}")
+    limit = _int(params, "limit", 1, MAX_FEATURES) or DEFAULT_FEATURES
+    out: list[dict[str, Any]] = []
+    matched = 0
+    for m, on in snap.features:
+        if (
+            (fleet is not None and m.fleet != fleet)
+            or (source is not None and m.origin != source)
+            or (kind is not None and m.kind != kind)
+            or (from_m is not None and m.chainage_m < from_m)
+            or (to_m is not None and m.chainage_m > to_m)
+        ):
+            continue
+        matched += 1
+        if len(out) < limit:
+            d = m.to_dict()
+            d["alert_sites"] = on
+            out.append(d)
+    return {
+        "maps": _maps(snap, fleet),
+        "total": len(snap.features),
+        "matched": matched,
+        "features": out,
+    }
 
 
 def get_site(snap: Snapshot, site_id: str) -> dict[str, Any]:

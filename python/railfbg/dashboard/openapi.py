@@ -6,7 +6,16 @@ from typing import Any
 
 from railfbg import __version__
 from railfbg.alerts.bounds import KINDS, SIDES, STAGES
-from railfbg.dashboard.api import DEFAULT_LIMIT, LABEL_FILTERS, MAX_BODY_BYTES, MAX_LIMIT
+from railfbg.dashboard.api import (
+    DEFAULT_FEATURES,
+    DEFAULT_LIMIT,
+    LABEL_FILTERS,
+    MAX_BODY_BYTES,
+    MAX_FEATURES,
+    MAX_LIMIT,
+    SITE_SIDES,
+)
+from railfbg.dashboard.fleetmap import ORIGINS
 from railfbg.dashboard.labels import MAX_BY, MAX_NOTE, STATUSES
 
 
@@ -143,6 +152,60 @@ _SITE: dict[str, Any] = {
             "description": "the same alerts as fleet/vehicle/id (two vehicles may share an id)",
         },
         "label": {"oneOf": [{"$ref": "#/components/schemas/Label"}, {"type": "null"}]},
+        "side": {
+            "type": "string",
+            "enum": list(SITE_SIDES),
+            "description": "known: marked false alarm or known feature, or (unmarked or "
+            "inspected) lying on a known feature of its fleet's map with no defect site of the "
+            "map as near; defect otherwise",
+        },
+        "known_by": {
+            "type": ["string", "null"],
+            "enum": ["mark", "map", None],
+            "description": "why it is on the known side (null on the defect side)",
+        },
+        "map_site": {
+            "oneOf": [{"$ref": "#/components/schemas/MapSite"}, {"type": "null"}],
+            "description": "the site of the fleet's map it lies on (within the map's tolerance)",
+        },
+    },
+}
+
+_MAP_SITE: dict[str, Any] = {
+    "type": "object",
+    "description": "A site of a fleet's track map (railfbg.detect.TrackMap).",
+    "properties": {
+        "fleet": {"type": "string"},
+        "chainage_m": {**_NUM, "description": "m, the map's frame (line chainage)"},
+        "rail": {"type": "string", "enum": ["left", "right", ""]},
+        "kind": {"type": "string", "description": "asset kind, feature, crack or break"},
+        "source": {
+            "type": "string",
+            "enum": [*ORIGINS, "defect"],
+            "description": "asset register, learned from runs, marked by a person, or a "
+            "defect site",
+        },
+        "runs_seen": {"type": "integer"},
+        "runs_passed": {"type": "integer"},
+        "confidence": {"type": "number", "minimum": 0, "maximum": 1},
+        "first_seen_ns": {"type": ["integer", "null"], "description": "UTC ns"},
+        "last_seen_ns": {"type": ["integer", "null"], "description": "UTC ns"},
+    },
+}
+
+_MAP_SUMMARY: dict[str, Any] = {
+    "type": "object",
+    "description": "A fleet's map (table fleet_maps of the collector's file).",
+    "properties": {
+        "fleet": {"type": "string"},
+        "version": {"type": "integer", "description": "+1 at every change; -1 unreadable"},
+        "updated_ns": _NS,
+        "runs": {"type": "integer"},
+        "tolerance_m": _NUM,
+        "features": {"type": "integer"},
+        "by_source": {"type": "object", "additionalProperties": {"type": "integer"}},
+        "defects": {"type": "integer"},
+        "error": {"type": ["string", "null"], "description": "why the row is no map"},
     },
 }
 
@@ -283,6 +346,47 @@ def openapi_document() -> dict[str, Any]:
                         "seq": {"type": "integer"},
                         "total": {"type": "integer"},
                         "sites": {"type": "array", "items": {"$ref": "#/components/schemas/Site"}},
+                        "maps": {
+                            "type": "array",
+                            "items": {"$ref": "#/components/schemas/FleetMap"},
+                        },
+                        "map_defects": {
+                            "type": "array",
+                            "items": {"$ref": "#/components/schemas/MapSite"},
+                            "description": "defect sites of the maps no alert site lies on",
+                        },
+                    },
+                },
+                "MapSite": _MAP_SITE,
+                "FleetMap": _MAP_SUMMARY,
+                "FeatureList": {
+                    "type": "object",
+                    "properties": {
+                        "maps": {
+                            "type": "array",
+                            "items": {"$ref": "#/components/schemas/FleetMap"},
+                        },
+                        "total": {"type": "integer"},
+                        "matched": {"type": "integer"},
+                        "features": {
+                            "type": "array",
+                            "items": {
+                                "allOf": [
+                                    {"$ref": "#/components/schemas/MapSite"},
+                                    {
+                                        "type": "object",
+                                        "properties": {
+                                            "alert_sites": {
+                                                "type": "array",
+                                                "items": {"type": "string"},
+                                                "description": "site_ids of the alert sites "
+                                                "shown as known because they lie on it",
+                                            }
+                                        },
+                                    },
+                                ]
+                            },
+                        },
                     },
                 },
                 "Signal": _SIGNAL,
@@ -364,8 +468,34 @@ def openapi_document() -> dict[str, Any]:
                         _q("kind", {"type": "string", "enum": list(KINDS)}, "site kind"),
                         _q("confirmed", _BOOL, "seen by >= 2 vehicles or not"),
                         _q("label", {"type": "string", "enum": list(LABEL_FILTERS)}, "label"),
+                        _q(
+                            "side", {"type": "string", "enum": list(SITE_SIDES)}, "defects or known"
+                        ),
                     ],
                     "responses": {"200": _ok("SiteList", "sites"), "400": _ERR},
+                }
+            },
+            "/api/features": {
+                "get": {
+                    "summary": "Known features of the fleet maps, by fleet and chainage",
+                    "parameters": [
+                        _q("fleet", _SEG, "only this fleet"),
+                        _q("source", {"type": "string", "enum": list(ORIGINS)}, "origin"),
+                        _q("kind", {"type": "string", "maxLength": 64}, "only this kind"),
+                        _q("from_m", _NUM, "chainage at or beyond (m)"),
+                        _q("to_m", _NUM, "chainage at or before (m)"),
+                        _q(
+                            "limit",
+                            {
+                                "type": "integer",
+                                "minimum": 1,
+                                "maximum": MAX_FEATURES,
+                                "default": DEFAULT_FEATURES,
+                            },
+                            "at most this many",
+                        ),
+                    ],
+                    "responses": {"200": _ok("FeatureList", "known features"), "400": _ERR},
                 }
             },
             "/api/sites/{site_id}": {
@@ -379,11 +509,14 @@ def openapi_document() -> dict[str, Any]:
             },
             "/api/sites/{site_id}/label": {
                 "post": {
-                    "summary": "Mark a site inspected, confirmed defect or false alarm",
+                    "summary": "Mark a site inspected, confirmed defect, false alarm, known feature "
+                    "or repaired",
                     "description": (
                         f"Body: a JSON object of at most {MAX_BODY_BYTES} bytes, Content-Type "
                         "application/json. Labels are kept as a history; a site shows the "
-                        "latest."
+                        "latest. false_alarm and known_feature make the place a known feature "
+                        "of the fleet's map, repaired clears a defect site there (the "
+                        "collector folds them in)."
                     ),
                     "security": [{"bearer": []}, {"basic": []}, {}],
                     "parameters": [

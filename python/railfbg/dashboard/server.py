@@ -420,6 +420,9 @@ class _Handler(BaseHTTPRequestHandler):
         api._only(params, set())
         self.send_json(200, api.get_site(self.app.view.snapshot(), args[0]))
 
+    def features(self, args: list[str], params: dict[str, list[str]]) -> None:
+        self.send_json(200, api.list_features(self.app.view.snapshot(), params))
+
     def labels(self, args: list[str], params: dict[str, list[str]]) -> None:
         self.send_json(200, api.list_labels(self.app.view, params))
 
@@ -511,6 +514,7 @@ _API_GET: dict[str, _Route] = {
     "health": _Handler.health,
     "alerts": _Handler.alerts,
     "sites": _Handler.sites,
+    "features": _Handler.features,
     "labels": _Handler.labels,
     "events": _Handler.events,
     "openapi.json": _Handler.openapi,

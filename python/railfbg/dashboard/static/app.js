@@ -114,6 +114,7 @@ function markControls(site) {
         class: `mark mark-${status}`,
         "data-status": status,
         "aria-pressed": site.label && site.label.status === status ? "true" : "false",
+        title: STATUS_HELP[status],
         onclick: () => mark(site.site_id, status, note.value),
       },
       text,
@@ -196,7 +197,7 @@ function alertsPage() {
         "label",
         {},
         "Mark ",
-        select("label", { "": "any", none: "unmarked", inspected: "inspected", confirmed_defect: "confirmed defect", false_alarm: "false alarm" }, q.get("label") || ""),
+        select("label", LABEL_CHOICES, q.get("label") || ""),
       ),
       el("label", {}, "Stage ", select("stage", { "": "any", early: "early", final: "final", withdrawn: "withdrawn" }, q.get("stage") || "")),
       el("label", {}, "Standing ", select("current", { "": "any", true: "standing now", false: "superseded or withdrawn" }, q.get("current") || "")),
@@ -289,76 +290,177 @@ function sitesPage() {
         "label",
         {},
         "Mark ",
-        select("label", { "": "any", none: "unmarked", inspected: "inspected", confirmed_defect: "confirmed defect", false_alarm: "false alarm" }, q.get("label") || ""),
+        select("label", LABEL_CHOICES, q.get("label") || ""),
       ),
     ],
     () => load(),
   );
   const summary = el("p", { class: "summary muted" }, "loading\u2026");
+  const mapState = el("p", { class: "map-state muted small" });
   const strip = el("div", { class: "strip-wrap" });
+  const siteHead = () => el("thead", {}, el("tr", {}, ["Position", "Kind", "Seen by", "First / last seen", "State", "Mark"].map((h) => el("th", {}, h))));
   const tbody = el("tbody", { id: "site-rows" });
-  const table = el(
+  const table = el("table", { class: "list sites" }, siteHead(), tbody);
+  const knownBody = el("tbody", { id: "known-site-rows" });
+  const knownTable = el("table", { class: "list sites known" }, siteHead(), knownBody);
+  const featureBody = el("tbody", { id: "feature-rows" });
+  const featureTable = el(
     "table",
-    { class: "list sites" },
-    el("thead", {}, el("tr", {}, ["Position", "Kind", "Seen by", "First / last seen", "State", "Mark"].map((h) => el("th", {}, h)))),
-    tbody,
+    { class: "list features" },
+    el("thead", {}, el("tr", {}, ["Chainage", "Rail", "Kind", "Source", "Runs seen", "Confidence", "Last seen", "Alert sites"].map((h) => el("th", {}, h)))),
+    featureBody,
   );
-  main.replaceChildren(el("h1", {}, "Sites along the line"), form, summary, strip, el("div", { class: "scroll" }, table));
+  const knownSummary = el("p", { class: "summary muted" });
+  const featureSummary = el("p", { class: "summary muted small" });
+  const FEATURE_PAGE = 500;
+  let featureLimit = FEATURE_PAGE;
+  main.replaceChildren(
+    el("h1", {}, "Sites along the line"),
+    form,
+    mapState,
+    strip,
+    el("h2", { class: "section" }, "Defect sites"),
+    summary,
+    el("div", { class: "scroll" }, table),
+    el("h2", { class: "section", id: "known" }, "Known features"),
+    knownSummary,
+    el("div", { class: "scroll" }, knownTable),
+    featureSummary,
+    el("div", { class: "scroll" }, featureTable),
+  );
+
+  function siteRow(s, notes) {
+    const marks = markControls(s);
+    if (notes[s.site_id]) marks.querySelector(".note").value = notes[s.site_id];
+    const first = s.alert_ids.length ? s.site_id : null;
+    const m = s.map_site;
+    const onMap = m
+      ? el("div", { class: "muted small map-ref" }, `${s.side === "known" ? "on" : "map:"} ${m.kind} at ${fmtM(m.chainage_m)} (${SOURCE_TEXT[m.source] || m.source})`)
+      : null;
+    return el(
+      "tr",
+      { id: "site-" + s.site_id, "data-site": s.site_id, class: s.label && s.label.status === "repaired" ? "repaired" : null },
+      el(
+        "td",
+        { "data-h": "Position" },
+        el("strong", {}, fmtM(s.odometer_m)),
+        el("div", { class: "muted small" }, s.fleet, s.lat_deg !== null ? ` \u00b7 ${fmtLatLon(s.lat_deg, s.lon_deg)}` : ""),
+      ),
+      el("td", { "data-h": "Kind" }, kindBadge(s.kind), el("div", { class: "muted small" }, `max score ${s.max_score.toFixed(2)}`)),
+      el(
+        "td",
+        { "data-h": "Seen by" },
+        `${s.vehicles} vehicle${s.vehicles === 1 ? "" : "s"}, ${s.passes} pass${s.passes === 1 ? "" : "es"}`,
+        el("div", { class: "muted small" }, `${s.alerts} alerts: ${s.vehicle_names.join(", ")}`),
+      ),
+      el(
+        "td",
+        { "data-h": "Seen" },
+        fmtTime(s.first_ns),
+        el("div", { class: "muted small" }, `last ${fmtTime(s.last_ns)} (${ago(s.last_ns)})`),
+      ),
+      el(
+        "td",
+        { "data-h": "State" },
+        s.confirmed ? el("span", { class: "badge confirmed" }, "confirmed") : el("span", { class: "badge single" }, "1 vehicle"),
+        " ",
+        labelBadge(s.label && s.label.status),
+        s.known_by === "map" ? [" ", el("span", { class: "badge known-map", title: "lies on a known feature of the fleet's map" }, "in the map")] : null,
+        onMap,
+        first ? el("div", { class: "small" }, el("a", { href: alertHref(first) }, "first alert \u203a")) : null,
+      ),
+      el("td", { "data-h": "Mark" }, marks),
+    );
+  }
+
+  function mapDefectRow(m) {
+    return el(
+      "tr",
+      { class: "map-only" },
+      el("td", { "data-h": "Position" }, el("strong", {}, fmtM(m.chainage_m)), el("div", { class: "muted small" }, m.fleet, m.rail ? ` \u00b7 ${m.rail} rail` : "")),
+      el("td", { "data-h": "Kind" }, kindBadge(m.kind)),
+      el("td", { "data-h": "Seen by" }, "the fleet's map", el("div", { class: "muted small" }, "no stored alert here")),
+      el("td", { "data-h": "Seen" }, m.last_seen_ns ? fmtTime(m.last_seen_ns) : "\u2014"),
+      el("td", { "data-h": "State" }, el("span", { class: "badge map-defect" }, "map defect site")),
+      el("td", { "data-h": "Mark", class: "muted small" }, "cleared by a repaired mark on its alert site, or railfbg trackmap"),
+    );
+  }
+
+  function featureRow(f) {
+    return el(
+      "tr",
+      { "data-chainage": f.chainage_m },
+      el("td", { "data-h": "Chainage" }, el("strong", {}, fmtM(f.chainage_m)), el("div", { class: "muted small" }, f.fleet)),
+      el("td", { "data-h": "Rail" }, f.rail || "\u2014"),
+      el("td", { "data-h": "Kind" }, f.kind),
+      el("td", { "data-h": "Source" }, el("span", { class: `badge source-${f.source}` }, SOURCE_TEXT[f.source] || f.source)),
+      el("td", { "data-h": "Runs seen", class: "num" }, `${f.runs_seen} of ${f.runs_passed}`),
+      el("td", { "data-h": "Confidence", class: "num" }, f.confidence.toFixed(2)),
+      el("td", { "data-h": "Last seen" }, f.last_seen_ns ? [fmtTime(f.last_seen_ns), el("div", { class: "muted small" }, ago(f.last_seen_ns))] : el("span", { class: "muted" }, "never")),
+      el(
+        "td",
+        { "data-h": "Alert sites" },
+        f.alert_sites.length ? f.alert_sites.map((id) => el("a", { href: "#site-" + encodeURIComponent(id), class: "small" }, "site \u203a ")) : el("span", { class: "muted" }, "\u2014"),
+      ),
+    );
+  }
 
   async function load() {
-    let data;
+    let data, feats;
     try {
-      data = await api("/api/sites?" + apiParams(["kind", "confirmed", "label", "fleet", "vehicle"]));
+      const fleet = apiParams(["fleet"]).toString();
+      [data, feats] = await Promise.all([
+        api("/api/sites?" + apiParams(["kind", "confirmed", "label", "fleet", "vehicle"])),
+        api(`/api/features?limit=${featureLimit}${fleet ? "&" + fleet : ""}`),
+      ]);
     } catch (e) {
       summary.textContent = `Could not load sites: ${e.message}`;
       return;
     }
-    const confirmed = data.sites.filter((s) => s.confirmed).length;
-    summary.textContent = `${data.sites.length} of ${data.total} sites, ${confirmed} confirmed by two or more vehicles`;
-    strip.replaceChildren(data.sites.length ? lineStrip(data.sites) : "");
+    const defects = data.sites.filter((s) => s.side !== "known");
+    const known = data.sites.filter((s) => s.side === "known");
+    const confirmed = defects.filter((s) => s.confirmed).length;
+    const repaired = defects.filter((s) => s.label && s.label.status === "repaired").length;
+    summary.textContent =
+      `${defects.length} defect sites of ${data.total} alert sites, ${confirmed} confirmed by two or more vehicles` +
+      (repaired ? `, ${repaired} repaired` : "") +
+      (data.map_defects.length ? `; ${data.map_defects.length} more in the fleet map only` : "");
+    mapState.replaceChildren(
+      ...(data.maps.length
+        ? data.maps.map((m) =>
+            el(
+              "span",
+              { class: "map-line" + (m.error ? " bad" : "") },
+              m.error
+                ? `Fleet ${m.fleet}: the map could not be read (${m.error}).`
+                : `Fleet ${m.fleet} map: version ${m.version}, updated ${ago(m.updated_ns)}, ${m.runs} runs; ${m.features} known features ` +
+                    `(${m.by_source.asset} from the asset register, ${m.by_source.learned} learned, ${m.by_source.marked} marked), ${m.defects} defect sites. `,
+            ),
+          )
+        : ["No fleet map yet: the collector has not stored one (railfbg trackmap import --db can start it from an asset register), so every alert site is listed as a defect site."]),
+    );
+    strip.replaceChildren(data.sites.length || feats.features.length ? lineStrip(data.sites, feats.features) : "");
     // Keep a half-typed note if the list refreshes under it.
     const notes = {};
-    for (const n of tbody.querySelectorAll(".marks")) notes[n.dataset.site] = n.querySelector(".note").value;
-    tbody.replaceChildren(
-      ...data.sites.map((s) => {
-        const marks = markControls(s);
-        if (notes[s.site_id]) marks.querySelector(".note").value = notes[s.site_id];
-        const first = s.alert_ids.length ? s.site_id : null;
-        return el(
-          "tr",
-          { id: "site-" + s.site_id, "data-site": s.site_id },
-          el(
-            "td",
-            { "data-h": "Position" },
-            el("strong", {}, fmtM(s.odometer_m)),
-            el("div", { class: "muted small" }, s.fleet, s.lat_deg !== null ? ` \u00b7 ${fmtLatLon(s.lat_deg, s.lon_deg)}` : ""),
-          ),
-          el("td", { "data-h": "Kind" }, kindBadge(s.kind), el("div", { class: "muted small" }, `max score ${s.max_score.toFixed(2)}`)),
-          el(
-            "td",
-            { "data-h": "Seen by" },
-            `${s.vehicles} vehicle${s.vehicles === 1 ? "" : "s"}, ${s.passes} pass${s.passes === 1 ? "" : "es"}`,
-            el("div", { class: "muted small" }, `${s.alerts} alerts: ${s.vehicle_names.join(", ")}`),
-          ),
-          el(
-            "td",
-            { "data-h": "Seen" },
-            fmtTime(s.first_ns),
-            el("div", { class: "muted small" }, `last ${fmtTime(s.last_ns)} (${ago(s.last_ns)})`),
-          ),
-          el(
-            "td",
-            { "data-h": "State" },
-            s.confirmed ? el("span", { class: "badge confirmed" }, "confirmed") : el("span", { class: "badge single" }, "1 vehicle"),
-            " ",
-            labelBadge(s.label && s.label.status),
-            first ? el("div", { class: "small" }, el("a", { href: alertHref(first) }, "first alert \u203a")) : null,
-          ),
-          el("td", { "data-h": "Mark" }, marks),
-        );
-      }),
+    for (const n of main.querySelectorAll(".marks")) notes[n.dataset.site] = n.querySelector(".note").value;
+    tbody.replaceChildren(...defects.map((s) => siteRow(s, notes)), ...data.map_defects.map(mapDefectRow));
+    if (!defects.length && !data.map_defects.length) tbody.replaceChildren(el("tr", {}, el("td", { colspan: 6, class: "muted empty" }, "No defect sites match.")));
+    knownSummary.textContent = known.length
+      ? `${known.length} alert sites are known features: marked false alarm or known feature, or on a known feature of the fleet's map.`
+      : "No alert site is on a known feature.";
+    knownBody.replaceChildren(...known.map((s) => siteRow(s, notes)));
+    knownTable.hidden = !known.length;
+    const shown = feats.features.length;
+    featureSummary.replaceChildren(
+      feats.total
+        ? `${feats.matched} known features in the fleet map${feats.matched > shown ? ` (first ${shown} shown)` : ""}.`
+        : "The fleet map holds no known feature yet.",
+      feats.matched > shown
+        ? [" ", el("button", { type: "button", class: "more", onclick: () => { featureLimit = 10000; load(); } }, `Show all ${feats.matched}`)]
+        : null,
     );
-    if (!data.sites.length) tbody.replaceChildren(el("tr", {}, el("td", { colspan: 6, class: "muted empty" }, "No sites match.")));
+    featureBody.replaceChildren(...feats.features.map(featureRow));
+    featureTable.hidden = !shown;
     if (location.hash) {
       const row = document.getElementById(decodeURIComponent(location.hash.slice(1)));
       if (row) row.classList.add("target");

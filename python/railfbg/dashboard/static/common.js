@@ -9,7 +9,20 @@ const STATUS_TEXT = {
   inspected: "Inspected",
   confirmed_defect: "Confirmed defect",
   false_alarm: "False alarm",
+  known_feature: "Known feature",
+  repaired: "Repaired",
 };
+// What each mark does to the fleet's track map (the collector folds marks into it).
+const STATUS_HELP = {
+  inspected: "looked at, no verdict; the map is unchanged",
+  confirmed_defect: "a real defect; stays a defect site in the map",
+  false_alarm: "no defect here; the map learns the place as a known feature",
+  known_feature: "a joint, frog or switch; the map learns it as a known feature",
+  repaired: "the defect was repaired; the map clears its defect site",
+};
+// The mark filter's choices: any, unmarked, then every mark.
+const LABEL_CHOICES = { "": "any", none: "unmarked", ...Object.fromEntries(Object.entries(STATUS_TEXT).map(([k, v]) => [k, v.toLowerCase()])) };
+const SOURCE_TEXT = { asset: "asset register", learned: "learned", marked: "marked", defect: "defect" };
 const main = document.getElementById("main");
 
 // -- small helpers ---------------------------------------------------------------------------

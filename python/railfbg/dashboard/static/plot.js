@@ -128,11 +128,12 @@ function signalPlots(sig) {
   );
 }
 
-function lineStrip(sites) {
-  // The line as one axis of chainage; every site a mark on it (sites of other fleets share the
-  // axis: odometers are line chainage).
+function lineStrip(sites, features) {
+  // The line as one axis of chainage; every alert site a mark on it (sites of other fleets share
+  // the axis: odometers are line chainage), the fleet map's known features as grey ticks below.
+  features = features || [];
   const W = drawWidth(14), H = 70, L = 20, R = 20;
-  const xs = sites.map((s) => s.odometer_m);
+  const xs = [...sites.map((s) => s.odometer_m), ...features.map((f) => f.chainage_m)];
   let lo = Math.min(...xs), hi = Math.max(...xs);
   if (hi - lo < 100) { lo -= 50; hi += 50; }
   const span = hi - lo;
@@ -144,12 +145,17 @@ function lineStrip(sites) {
     g.appendChild(svg("line", { x1: x(t), x2: x(t), y1: 26, y2: 34, class: "tick" }));
     g.appendChild(svg("text", { x: x(t), y: 55, class: "ticklabel", "text-anchor": "middle" }, `${(t / 1000).toFixed(span < 5000 ? 2 : 1)} km`));
   }
+  for (const f of features) {
+    g.appendChild(
+      svg("rect", { x: x(f.chainage_m) - 1, y: 36, width: 2, height: 8, class: `feature-mark source-${f.source}` }, svg("title", {}, `${fmtM(f.chainage_m)} \u00b7 ${f.kind} (${f.source})`)),
+    );
+  }
   for (const s of sites) {
     const status = s.label ? s.label.status : "none";
     const r = 5 + Math.min(8, s.passes * 1.5);
     const mark = svg(
       "circle",
-      { cx: x(s.odometer_m), cy: 30, r, class: `site-mark kind-${s.kind} mark-${status}${s.confirmed ? " confirmed" : ""}` },
+      { cx: x(s.odometer_m), cy: 30, r, class: `site-mark kind-${s.kind} mark-${status}${s.confirmed ? " confirmed" : ""}${s.side === "known" ? " known" : ""}` },
       svg("title", {}, `${fmtM(s.odometer_m)} \u00b7 ${s.kind} \u00b7 ${s.vehicles} vehicles, ${s.passes} passes`),
     );
     mark.addEventListener("click", () => {
