@@ -26,11 +26,14 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote, urlsplit
 
+import numpy as np
 import pytest
 
 from railfbg.alerts import Alert, AlertStore
 from railfbg.dashboard import DashboardConfig, DashboardServer
 from railfbg.dashboard.demo import demo_alerts, synthetic_excerpt
+from railfbg.detect.trackmap import Observation, TrackMap
+from test_dashboard_fleetmap import write_map
 
 _WS_GUID = "258EAFA5-E914-47DA-95CA-C5AB0DC85B11"
 
@@ -470,7 +473,28 @@ def test_many_page_loads_in_a_row_do_not_run_out_of_connections(page: Page, serv
     assert page.errors == []
 
 
-def test_phone_layout_and_screenshots(page: Page, serve: Any, tmp_path: Path) -> None:
+def fleet_map(path: Path, frog_m: float) -> None:
+    """The fleet's map as the collector would store it: an asset register (a joint every 500 m
+    from 12 m, a switch at 2400 m, a frog at ``frog_m``), four runs that saw them and two learned
+    features, and a crack alarm at 6700 m on the last run."""
+    assets = path.parent / "assets.csv"
+    rows = [f"{12 + 500 * k},bolted_joint,left" for k in range(20)]
+    rows += ["2400,switch,", f"{frog_m},frog,"]
+    assets.write_text("chainage_m,kind,rail\n" + "\n".join(rows) + "\n")
+    tm = TrackMap.from_assets(assets)
+    peaks = np.array([-1.0, -0.8, -0.6, -0.5])
+    seen = [s.chainage_m for s in tm.sites] + [700.5, 6100.2]
+    for run in range(4):
+        obs = [Observation(x, peaks, "none", "left", 20.0) for x in seen]
+        alarms = [(6700.0, "crack", "left")] if run == 3 else []
+        tm.observe(obs, (0.0, 10_000.0), alarms=alarms, now=NOW / 1e9 - 3600 * (4 - run))
+    tm.mark_known(9000.0)  # a person marked something there a known feature
+    write_map(path, "f1", tm, updated_ns=NOW)
+
+
+def test_phone_layout_and_screenshots(
+    page: Page, serve: Any, tmp_path: Path, store_path: Path
+) -> None:
     out = Path(os.environ.get("RAILFBG_DASHBOARD_SCREENSHOTS") or tmp_path)
     srv = serve()
     sites = api(srv, "/api/sites")["sites"]
@@ -494,10 +518,18 @@ def test_phone_layout_and_screenshots(page: Page, serve: Any, tmp_path: Path) ->
             method="POST",
         )
         urllib.request.urlopen(req, timeout=10).close()
+    fleet_map(store_path, sites[3]["odometer_m"] + 0.3)
     newest = api(srv, "/api/alerts?kind=break&limit=1")["alerts"][0]["id"]
+    # Defect side: 1520 (inspected), 5230 (confirmed), 9902 and the map's own crack at 6700;
+    # known side: 3810 (marked false alarm) and 8126 (on the map's frog).
+    sites_ready = (
+        "document.querySelectorAll('#site-rows tr').length === 4 && "
+        "document.querySelectorAll('#known-site-rows tr').length === 2 && "
+        "document.querySelectorAll('#feature-rows tr').length === 25"
+    )
     shots = {
         "dashboard_alerts.png": ("", f"{ROWS}.length === 18"),
-        "dashboard_sites.png": ("sites", "document.querySelectorAll('#site-rows tr').length === 5"),
+        "dashboard_sites.png": ("sites", sites_ready),
         "dashboard_alert.png": (
             "alerts/" + quote(newest, safe=""),
             "document.querySelectorAll('svg.plot').length === 5",
@@ -518,9 +550,9 @@ def test_phone_layout_and_screenshots(page: Page, serve: Any, tmp_path: Path) ->
     assert page.js("document.documentElement.scrollWidth") <= 390
     page.screenshot(out / "dashboard_phone_alerts.png", 390, mobile=True, max_h=1500)
     page.goto(srv.url + "sites")
-    page.wait("document.querySelectorAll('#site-rows tr').length === 5")
+    page.wait(sites_ready)
     assert page.js("document.documentElement.scrollWidth") <= 390
-    page.screenshot(out / "dashboard_phone_sites.png", 390, mobile=True, max_h=1500)
+    page.screenshot(out / "dashboard_phone_sites.png", 390, mobile=True, max_h=2400)
     page.goto(srv.url + "alerts/" + quote(newest, safe=""))
     page.wait("document.querySelectorAll('svg.plot').length === 5")
     time.sleep(0.3)

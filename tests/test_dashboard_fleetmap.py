@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-from test_dashboard_api import Client, insert, make_alert
 
 from railfbg.alerts import AlertStore
 from railfbg.cli import main
@@ -27,6 +26,7 @@ from railfbg.dashboard.labels import STATUSES
 from railfbg.dashboard.view import FleetView
 from railfbg.detect.trackmap import Observation, TrackMap
 from railfbg.detect.trackmap_commands import FLEET_MAPS_SCHEMA
+from test_dashboard_api import Client, insert, make_alert
 
 
 @pytest.fixture
@@ -40,10 +40,10 @@ def db(tmp_path: Path) -> Path:
 def serve(db: Path) -> Iterator[Any]:
     servers: list[DashboardServer] = []
 
-    def start() -> tuple[DashboardServer, Client]:
+    def start() -> Client:
         srv = DashboardServer(DashboardConfig(db, port=0, poll_s=0.05, insecure=True)).start()
         servers.append(srv)
-        return srv, Client(srv)
+        return Client(srv)
 
     yield start
     for s in servers:
@@ -107,7 +107,7 @@ def test_every_status_round_trips_and_an_unknown_one_is_refused(db: Path, serve:
         "known_feature",
         "repaired",
     )
-    srv, c = serve()
+    c = serve()
     for i, status in enumerate(STATUSES):
         got, doc = c.mark(f"f1/car-0001/a{i:04d}", status)
         assert got == 201 and doc["status"] == status
@@ -138,7 +138,7 @@ def test_sites_split_known_features_from_defects_on_a_fleet_map(
     db: Path, serve: Any, tmp_path: Path
 ) -> None:
     alert_sites(db)
-    srv, c = serve()
+    c = serve()
     # No map yet: no table, every alert site a defect, the page is told so.
     doc = c.get("/api/sites")
     assert doc["maps"] == [] and doc["map_defects"] == []
@@ -208,7 +208,7 @@ def test_marks_put_sites_on_either_side(db: Path, serve: Any, tmp_path: Path) ->
     alert_sites(db)
     insert(db, [make_alert(10, odometer_m=5000.0), make_alert(11, odometer_m=5500.0)])
     write_map(db, "f1", learned_map(tmp_path))
-    srv, c = serve()
+    c = serve()
     sid = {x: s["site_id"] for x, s in by_position(c.get("/api/sites")).items()}
 
     def side(x: int) -> tuple[str, str | None]:
@@ -239,7 +239,7 @@ def test_a_row_that_is_no_map_is_reported_not_fatal(db: Path, serve: Any) -> Non
     con.execute("INSERT INTO fleet_maps VALUES ('f1', 3, 5, '{\"format\": \"other\"}')")
     con.commit()
     con.close()
-    srv, c = serve()
+    c = serve()
     doc = c.get("/api/sites")
     [fm] = doc["maps"]
     assert fm["fleet"] == "f1" and "not a track map" in fm["error"] and "fleet 'f1'" in fm["error"]
@@ -285,7 +285,7 @@ def test_a_map_imported_with_the_command_shows_on_the_running_page(
     db: Path, serve: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     alert_sites(db)
-    srv, c = serve()
+    c = serve()
     assets = tmp_path / "assets.csv"
     assets.write_text("chainage_m,kind\n2000.5,switch\n")
     assert main(["trackmap", "import", str(assets), "--db", str(db), "--fleet", "f1"]) == 1

@@ -10,13 +10,20 @@ Figures (one JSON line each, see tools/bench), every loop bounded in time and co
 - snapshot rebuild after one new alert (ms: regroup all sites, attach labels); baseline:
   group_sites over the same alerts alone.
 - new alert stored -> `change` event on /api/events, p50 (ms); baseline: the feed's poll period.
+- with a fleet map of BENCH_DASHBOARD_MAP sites (5 000) in ``fleet_maps``: the snapshot rebuild
+  after a new map version (ms: parse the map, put every site on its side, no regrouping) and
+  after a new alert (ms), baseline group_sites alone; GET /api/sites and GET
+  /api/features?limit=1000 requests/s, baseline the sides found with TrackMap.near per alert
+  site (the map's own linear lookup, timed on 200 sites and scaled to all of them).
 Ratios are "larger is better": throughput value / baseline, time baseline / value.
 """
 
 from __future__ import annotations
 
 import http.client
+import json
 import os
+import sqlite3
 import statistics
 import sys
 import tempfile
@@ -28,8 +35,11 @@ from benchrow import row
 from railfbg.alerts import Alert, AlertStore, HistoryFilter, group_sites
 from railfbg.dashboard import DashboardConfig, DashboardServer
 from railfbg.dashboard.demo import synthetic_excerpt
+from railfbg.detect.trackmap import Site, TrackMap
+from railfbg.detect.trackmap_commands import FLEET_MAPS_SCHEMA
 
 N = int(os.environ.get("BENCH_DASHBOARD_N", "10000"))
+MAP_SITES = int(os.environ.get("BENCH_DASHBOARD_MAP", "5000"))
 SECONDS = float(os.environ.get("BENCH_DASHBOARD_S", "3"))
 NOW = 1_797_000_000_000_000_000
 
@@ -138,6 +148,69 @@ def main() -> int:
                 "< 1000 ms",
                 False,
             )
+            # A fleet map: a site every 10 m; those at multiples of 40 m hold a quarter of the
+            # alert sites (site centres are ~1 m past multiples of 20 m), the rest are beside.
+            tm = TrackMap(
+                [
+                    Site(k * 10.0 + (0.5 if k % 4 == 0 else 5.0), "", "bolted_joint", "asset")
+                    for k in range(MAP_SITES)
+                ],
+                max_sites=max(MAP_SITES, 1),
+            )
+            sql = sqlite3.connect(db, isolation_level=None)
+            sql.execute(FLEET_MAPS_SCHEMA)
+            map_rebuild = []
+            for k in range(5):
+                sql.execute(
+                    "INSERT INTO fleet_maps VALUES ('f1', ?, ?, ?) ON CONFLICT(fleet) DO UPDATE "
+                    "SET version = excluded.version, map_json = excluded.map_json",
+                    (k + 1, time.time_ns(), json.dumps(tm.to_dict())),
+                )
+                t0 = time.perf_counter()
+                snap = srv.view.snapshot()
+                map_rebuild.append(time.perf_counter() - t0)
+            sql.close()
+            known = sum(v.side.side == "known" for v in snap.sites)
+            row(
+                f"dashboard snapshot rebuild on a new map version, {MAP_SITES} map sites, "
+                f"{len(snap.sites)} sites ({known} known)",
+                statistics.median(map_rebuild) * 1e3,
+                "ms",
+                "group_sites over the same alerts",
+                base * 1e3,
+                "< 1000 ms",
+                False,
+            )
+            alert_rebuild = []
+            for k in range(5):
+                store.insert(alerts(1, N + 50 + k))
+                t0 = time.perf_counter()
+                srv.view.snapshot()
+                alert_rebuild.append(time.perf_counter() - t0)
+            row(
+                f"dashboard snapshot rebuild after one new alert, with the {MAP_SITES}-site map",
+                statistics.median(alert_rebuild) * 1e3,
+                "ms",
+                "group_sites over the same alerts",
+                base * 1e3,
+                "< 1000 ms",
+                False,
+            )
+            sample = snap.sites[:200]
+            t0 = time.perf_counter()
+            for v in sample:
+                tm.near(v.site.odometer_m)
+            near_all = (time.perf_counter() - t0) * len(snap.sites) / max(len(sample), 1)
+            for path in ("/api/sites", "/api/features?limit=1000"):
+                row(
+                    f"dashboard GET {path}, {MAP_SITES} map sites",
+                    rate(lambda path=path: get(path), max_n=2000),
+                    "requests/s",
+                    "sides by TrackMap.near per alert site (scaled from 200), per second",
+                    1.0 / near_all,
+                    ">= 5/s",
+                    True,
+                )
             # New alert -> change event.
             ev = http.client.HTTPConnection("127.0.0.1", srv.port, timeout=30)
             ev.request("GET", "/api/events")

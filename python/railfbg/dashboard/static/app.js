@@ -457,7 +457,7 @@ function sitesPage() {
         : "The fleet map holds no known feature yet.",
       feats.matched > shown
         ? [" ", el("button", { type: "button", class: "more", onclick: () => { featureLimit = 10000; load(); } }, `Show all ${feats.matched}`)]
-        : null,
+        : "",
     );
     featureBody.replaceChildren(...feats.features.map(featureRow));
     featureTable.hidden = !shown;
