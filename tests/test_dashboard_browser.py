@@ -645,3 +645,34 @@ def test_two_cars_with_one_alert_id_are_two_rows_and_two_pages(
     assert labels["f1/car-0301/same-id"]["status"] == "inspected"
     assert labels["f1/car-0300/same-id"] is None
     assert page.errors == []
+
+
+def test_known_feature_and_repaired_marks_move_a_site_between_the_sections(
+    page: Page, serve: Any, store_path: Path
+) -> None:
+    srv = serve()
+    sites = api(srv, "/api/sites")["sites"]
+    write_map(store_path, "f1", TrackMap())  # an empty map: the page says it has no features
+    sid = sites[0]["site_id"]
+    defect_row = f"document.querySelector('#site-rows tr[data-site=\"{sid}\"]')"
+    known_row = f"document.querySelector('#known-site-rows tr[data-site=\"{sid}\"]')"
+    page.goto(srv.url + "sites")
+    page.wait(f"{defect_row} !== null", what="the site among the defects")
+    assert "Fleet f1 map: version 1" in page.js("document.querySelector('.map-state').innerText")
+    assert page.js("document.getElementById('feature-rows').closest('table').hidden")
+    buttons = page.js(
+        f"[...{defect_row}.querySelectorAll('button.mark')].map(b => b.dataset.status)"
+    )
+    assert buttons == ["inspected", "confirmed_defect", "false_alarm", "known_feature", "repaired"]
+    page.js(f"{defect_row}.querySelector('button[data-status=known_feature]').click()")
+    page.wait(f"{known_row} !== null && {defect_row} === null", what="the site among the known")
+    assert page.js(f"{known_row}.querySelector('.badge.label-known_feature') !== null")
+    assert api(srv, f"/api/sites/{quote(sid)}")["side"] == "known"
+    page.js(f"{known_row}.querySelector('button[data-status=repaired]').click()")
+    page.wait(f"{defect_row} !== null && {known_row} === null", what="back among the defects")
+    assert page.js(f"{defect_row}.classList.contains('repaired')")
+    # The alert page says where the site stands.
+    page.goto(srv.url + "alerts/" + quote(sid))
+    page.wait("document.body.innerText.includes('Track map')", what="the alert page")
+    assert "defect site" in page.js("document.body.innerText")
+    assert page.errors == []

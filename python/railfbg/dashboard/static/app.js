@@ -280,6 +280,16 @@ function alertsPage() {
 
 // -- sites -----------------------------------------------------------------------------------
 
+// Which side of the Sites page a site is on, and why, in words.
+function siteSide(site) {
+  const m = site.map_site;
+  const where = m ? ` ${m.kind} at ${fmtM(m.chainage_m)} (${SOURCE_TEXT[m.source] || m.source})` : "";
+  if (site.side === "known") {
+    return site.known_by === "mark" ? `known feature (marked)${m ? "; map:" + where : ""}` : `known feature: on${where}`;
+  }
+  return m ? `defect site; map:${where}` : "defect site";
+}
+
 function sitesPage() {
   const q = query();
   const form = filterForm(
@@ -513,6 +523,7 @@ function alertPage(key) {
             ["Seen by", `${site.vehicles} vehicles (${site.vehicle_names.join(", ")}), ${site.passes} passes, ${site.alerts} alerts`],
             ["First / last", `${fmtTime(site.first_ns)} \u2013 ${fmtTime(site.last_ns)}`],
             ["State", [site.confirmed ? el("span", { class: "badge confirmed" }, "confirmed") : el("span", { class: "badge single" }, "1 vehicle"), " ", labelBadge(site.label && site.label.status)]],
+            ["Track map", siteSide(site)],
           ]),
           markControls(site),
           el("p", { class: "small" }, el("a", { href: "/sites#site-" + encodeURIComponent(site.site_id) }, "all sites \u203a")),
