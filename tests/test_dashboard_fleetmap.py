@@ -243,6 +243,7 @@ def test_a_row_that_is_no_map_is_reported_not_fatal(db: Path, serve: Any) -> Non
     doc = c.get("/api/sites")
     [fm] = doc["maps"]
     assert fm["fleet"] == "f1" and "not a track map" in fm["error"] and "fleet 'f1'" in fm["error"]
+    assert fm["version"] == 3
     assert {s["side"] for s in doc["sites"]} == {"defect"}
     assert c.get("/api/features")["total"] == 0
 

@@ -169,3 +169,15 @@ def test_bad_db_and_fleet_are_one_line_errors(
     assert version == 1 and [(s.chainage_m, s.kind, s.source) for s in tm.sites] == [
         (100.0, "frog", "asset")
     ]
+
+
+def test_two_assets_closer_than_the_tolerance_stay_two_sites(db: Path, tmp_path: Path) -> None:
+    seed(db)
+    assets = tmp_path / "assets.csv"
+    # Both within 1.5 m of the learned feature at 500.0: the first register row takes it, the
+    # second is a site of its own.
+    assets.write_text("chainage_m,kind\n500.4,frog\n501.0,switch\n")
+    assert main(["trackmap", "import", str(assets), "--db", str(db), "--fleet", "f1"]) == 0
+    got = [(round(s.chainage_m, 1), s.kind, s.source) for s in fleet_map(db)[2].sites]
+    assert got[1:3] == [(500.0, "frog", "asset"), (501.0, "switch", "asset")]
+    assert len(got) == 4

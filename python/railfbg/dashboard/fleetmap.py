@@ -180,6 +180,8 @@ class MapCache:
                 continue
             fresh = view_of_row(db, fleet, self.where)
             if fresh is not None:
+                if fresh.error is not None:
+                    fresh.version = version  # the row's, though its map could not be read
                 out[fleet] = fresh
         self.maps = out
         return out

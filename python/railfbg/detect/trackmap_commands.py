@@ -245,16 +245,20 @@ def _load_fleet(path: Path, fleet: str) -> FleetMap:
 def merge_assets(tm: TrackMap, assets: TrackMap) -> dict[str, int]:
     """Merge an asset register's sites into ``tm`` (in place) and count what happened: a site
     with nothing of ``tm`` within its tolerance is ``added``; a learned benign site there
-    becomes the asset (``promoted``: its signature and runs are kept, its kind is the
+    becomes the asset (``promoted``: its place, signature and runs are kept, its kind is the
     register's); an asset there takes the register's kind (``updated``, or ``unchanged``); a
-    defect site stays a defect and will be the asset again when repaired (``defect``)."""
+    defect site stays a defect and will be the asset again when repaired (``defect``). Each
+    site of ``tm`` takes one asset at most: two assets closer than the tolerance are two sites,
+    as :meth:`TrackMap.from_assets` makes them."""
     counts = dict.fromkeys(("added", "promoted", "updated", "unchanged", "defect"), 0)
+    taken: set[int] = set()
+    added = []
     for a in assets.sites:
         s = tm.near(a.chainage_m, a.rail)
-        if s is None:
-            tm.sites.append(a)
-            counts["added"] += 1
+        if s is None or id(s) in taken:
+            added.append(a)
             continue
+        taken.add(id(s))
         if not s.rail:
             s.rail = a.rail
         if s.is_defect:
@@ -269,6 +273,8 @@ def merge_assets(tm: TrackMap, assets: TrackMap) -> dict[str, int]:
             counts["updated"] += 1
         else:
             counts["unchanged"] += 1
+    tm.sites.extend(added)
+    counts["added"] = len(added)
     tm.sites.sort(key=lambda x: x.chainage_m)
     return counts
 
