@@ -58,7 +58,7 @@ def seed(db: Path, version: int = 4) -> TrackMap:
 def test_import_merges_into_the_fleet_map_and_bumps_its_version(
     db: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    seed(db, version=4)
+    seeded = seed(db, version=4)
     assets = tmp_path / "assets.csv"
     # 100.0: the learned feature at 100.3 (promoted); 820.5: the break (stays a defect);
     # 300.0: nothing there (added).
@@ -70,6 +70,7 @@ def test_import_merges_into_the_fleet_map_and_bumps_its_version(
     version, updated_ns, tm = fleet_map(db)
     assert version == 5 and updated_ns > UPDATED_NS
     assert tm.runs == 3  # the learned history is kept
+    assert tm.coverage == seeded.coverage and tm.coverage  # so are the stretches runs passed
     got = [(round(s.chainage_m, 1), s.kind, s.source, s.rail, s.runs_seen) for s in tm.sites]
     assert got == [
         (100.3, "bolted_joint", "asset", "left", 3),

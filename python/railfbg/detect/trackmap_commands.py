@@ -133,21 +133,16 @@ class FleetMap:
 
 def map_from_dict(data: Any, where: str) -> TrackMap:
     """A :class:`TrackMap` from ``TrackMap.to_dict()``'s layout (what :meth:`TrackMap.load`
-    reads from a file); anything else is a :class:`TrackMapError` starting with ``where``."""
-    from railfbg.detect.trackmap import FORMAT, VERSION, Site, TrackMap, TrackMapError
+    reads from a file: :meth:`TrackMap.from_dict` after the same format checks); anything else
+    is a :class:`TrackMapError` starting with ``where``."""
+    from railfbg.detect.trackmap import FORMAT, VERSION, TrackMap, TrackMapError
 
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise TrackMapError(f"{where}: not a track map (format is not {FORMAT!r})")
     if data.get("version") != VERSION:
         raise TrackMapError(f"{where}: track map version {data.get('version')!r} unsupported")
     try:
-        sites = [Site.from_dict(d) for d in data["sites"]]
-        return TrackMap(
-            sites,
-            runs=int(data["runs"]),
-            max_sites=int(data["max_sites"]),
-            tolerance_m=float(data["tolerance_m"]),
-        )
+        return TrackMap.from_dict(data)
     except (KeyError, TypeError, ValueError) as exc:
         raise TrackMapError(f"{where}: bad track map contents ({exc})") from None
 
