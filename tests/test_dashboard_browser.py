@@ -676,3 +676,22 @@ def test_known_feature_and_repaired_marks_move_a_site_between_the_sections(
     page.wait("document.body.innerText.includes('Track map')", what="the alert page")
     assert "defect site" in page.js("document.body.innerText")
     assert page.errors == []
+
+
+def test_the_known_features_table_filters_by_source(
+    page: Page, serve: Any, store_path: Path
+) -> None:
+    srv = serve()
+    fleet_map(store_path, 8126.0)
+    page.goto(srv.url + "sites?source=learned")
+    rows = "[...document.querySelectorAll('#feature-rows tr')]"
+    page.wait(f"{rows}.length === 2", what="the two learned features")
+    assert page.js(f"{rows}.map(r => r.dataset.chainage)") == ["700.5", "6100.2"]
+    assert "2 of 25 known features" in page.js("document.body.innerText")
+    page.js(
+        "const s = document.querySelector('select[name=source]'); s.value = 'marked';"
+        "s.dispatchEvent(new Event('change', { bubbles: true }))"
+    )
+    page.wait(f"{rows}.length === 1", what="the marked feature")
+    assert page.js("location.search") == "?source=marked"
+    assert page.errors == []

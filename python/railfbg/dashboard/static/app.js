@@ -302,6 +302,7 @@ function sitesPage() {
         "Mark ",
         select("label", LABEL_CHOICES, q.get("label") || ""),
       ),
+      el("label", {}, "Known from ", select("source", { "": "any", asset: "asset register", learned: "learned", marked: "marked" }, q.get("source") || "")),
     ],
     () => load(),
   );
@@ -418,10 +419,11 @@ function sitesPage() {
   async function load() {
     let data, feats;
     try {
-      const fleet = apiParams(["fleet"]).toString();
+      const fq = apiParams(["fleet", "source"]);
+      fq.set("limit", String(featureLimit));
       [data, feats] = await Promise.all([
         api("/api/sites?" + apiParams(["kind", "confirmed", "label", "fleet", "vehicle"])),
-        api(`/api/features?limit=${featureLimit}${fleet ? "&" + fleet : ""}`),
+        api("/api/features?" + fq),
       ]);
     } catch (e) {
       summary.textContent = `Could not load sites: ${e.message}`;
@@ -463,7 +465,7 @@ function sitesPage() {
     const shown = feats.features.length;
     featureSummary.replaceChildren(
       feats.total
-        ? `${feats.matched} known features in the fleet map${feats.matched > shown ? ` (first ${shown} shown)` : ""}.`
+        ? `${feats.matched} of ${feats.total} known features of the fleet map${feats.matched > shown ? ` (first ${shown} shown)` : ""}.`
         : "The fleet map holds no known feature yet.",
       feats.matched > shown
         ? [" ", el("button", { type: "button", class: "more", onclick: () => { featureLimit = 10000; load(); } }, `Show all ${feats.matched}`)]
