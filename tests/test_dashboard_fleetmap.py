@@ -12,6 +12,7 @@ import csv
 import io
 import json
 import sqlite3
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -230,6 +231,17 @@ def test_marks_put_sites_on_either_side(db: Path, serve: Any, tmp_path: Path) ->
     assert c.mark(sid[2000], "confirmed_defect")[0] == 201
     assert side(2000) == ("defect", None)
     assert [s["odometer_m"] for s in c.get("/api/sites?side=known")["sites"]] == [4000.0, 5000.0]
+    assert not any(s["reopened"] for s in c.get("/api/sites")["sites"])
+    # A car alarms again at the site marked known feature, and at the repaired one: the marks
+    # no longer settle them.
+    later = time.time_ns() + 10**9
+    insert(db, [make_alert(30, odometer_m=5000.2, detected_ns=later)])
+    insert(db, [make_alert(31, odometer_m=5500.1, detected_ns=later)])
+    sites = by_position(c.get("/api/sites"))
+    assert (sites[5000]["side"], sites[5000]["reopened"]) == ("defect", True)
+    assert (sites[5500]["side"], sites[5500]["reopened"]) == ("defect", True)
+    assert sites[5000]["label"]["status"] == "known_feature"
+    assert sites[4000]["reopened"] is False  # inspected: nothing to reopen
 
 
 def test_a_row_that_is_no_map_is_reported_not_fatal(db: Path, serve: Any) -> None:

@@ -192,35 +192,47 @@ class Side:
     """Where an alert site is shown: ``side`` "defect" or "known"; ``by`` says why it is known
     ("mark": a false alarm or known feature mark, "map": it lies on a known feature of the
     fleet's map), None on the defect side; ``map_site`` the map site it lies on, if any (a
-    defect site of the map is preferred on the defect side, a benign one on the known side)."""
+    defect site of the map is preferred on the defect side, a benign one on the known side);
+    ``reopened``: the site was marked false alarm, known feature or repaired, and an alert was
+    detected there after the mark (a car alarmed again: the mark no longer settles it)."""
 
     side: str
     by: str | None
     map_site: MapSite | None
+    reopened: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "side": self.side,
             "known_by": self.by,
             "map_site": None if self.map_site is None else self.map_site.to_dict(),
+            "reopened": self.reopened,
         }
 
 
 DEFECT = Side("defect", None, None)
 
 
-def side_of(odometer_m: float, status: str | None, fmap: FleetMapView | None) -> Side:
-    """Sort an alert site (its centre ``odometer_m``, its latest mark ``status``) by the rules
-    of docs/dashboard.md: a false alarm or known feature mark puts it on the known side; a
-    confirmed defect or repaired mark keeps it a defect; unmarked (or inspected), it is known
-    when it lies on a benign site of its fleet's map and no defect site of the map is as near
-    (a defect site within reach is never hidden by a feature beside it), else a defect."""
+def side_of(
+    odometer_m: float,
+    status: str | None,
+    fmap: FleetMapView | None,
+    alerted_since_mark: bool = False,
+) -> Side:
+    """Sort an alert site (its centre ``odometer_m``, its latest mark ``status``, whether one of
+    its alerts was detected after that mark) by the rules of docs/dashboard.md: a false alarm
+    or known feature mark puts it on the known side, unless a car alarmed there after the mark
+    (then it is a defect again, ``reopened``); a confirmed defect or repaired mark keeps it a
+    defect; unmarked (or inspected), it is known when it lies on a benign site of its fleet's
+    map and no defect site of the map is within reach (a defect site is never hidden by a
+    feature beside it), else a defect."""
     defect = None if fmap is None else fmap.nearest(odometer_m, defect=True)
     benign = None if fmap is None else fmap.nearest(odometer_m, defect=False)
-    if status in KNOWN_STATUSES:
+    settled = status in (*KNOWN_STATUSES, "repaired")
+    if status in KNOWN_STATUSES and not alerted_since_mark:
         return Side("known", "mark", benign)
-    if status in ("confirmed_defect", "repaired") or defect is not None:
-        return Side("defect", None, defect or benign)
+    if status in (*KNOWN_STATUSES, "confirmed_defect", "repaired") or defect is not None:
+        return Side("defect", None, defect or benign, settled and alerted_since_mark)
     if benign is not None:
         return Side("known", "map", benign)
     return DEFECT

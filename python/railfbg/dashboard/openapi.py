@@ -168,6 +168,11 @@ _SITE: dict[str, Any] = {
             "oneOf": [{"$ref": "#/components/schemas/MapSite"}, {"type": "null"}],
             "description": "the site of the fleet's map it lies on (within the map's tolerance)",
         },
+        "reopened": {
+            "type": "boolean",
+            "description": "marked false alarm, known feature or repaired, and an alert was "
+            "detected there after the mark: a defect again",
+        },
     },
 }
 

@@ -342,7 +342,10 @@ class FleetView:
                 vehicle_names=sorted({r.vehicle for r in members}),
                 label=label,
                 side=side_of(
-                    s.odometer_m, None if label is None else label.status, maps.get(s.fleet)
+                    s.odometer_m,
+                    None if label is None else label.status,
+                    maps.get(s.fleet),
+                    label is not None and s.last_ns > label.labelled_ns,
                 ),
             )
             sites.append(view)

@@ -284,6 +284,7 @@ function alertsPage() {
 function siteSide(site) {
   const m = site.map_site;
   const where = m ? ` ${m.kind} at ${fmtM(m.chainage_m)} (${SOURCE_TEXT[m.source] || m.source})` : "";
+  if (site.reopened) return `defect site: alerted again since marked ${STATUS_TEXT[site.label.status].toLowerCase()}${m ? "; map:" + where : ""}`;
   if (site.side === "known") {
     return site.known_by === "mark" ? `known feature (marked)${m ? "; map:" + where : ""}` : `known feature: on${where}`;
   }
@@ -350,7 +351,7 @@ function sitesPage() {
       : null;
     return el(
       "tr",
-      { id: "site-" + s.site_id, "data-site": s.site_id, class: s.label && s.label.status === "repaired" ? "repaired" : null },
+      { id: "site-" + s.site_id, "data-site": s.site_id, class: s.label && s.label.status === "repaired" && !s.reopened ? "repaired" : null },
       el(
         "td",
         { "data-h": "Position" },
@@ -377,6 +378,7 @@ function sitesPage() {
         " ",
         labelBadge(s.label && s.label.status),
         s.known_by === "map" ? [" ", el("span", { class: "badge known-map", title: "lies on a known feature of the fleet's map" }, "in the map")] : null,
+        s.reopened ? [" ", el("span", { class: "badge reopened", title: "a car alarmed here after the site was marked" }, "alerted since marked")] : null,
         onMap,
         first ? el("div", { class: "small" }, el("a", { href: alertHref(first) }, "first alert \u203a")) : null,
       ),
