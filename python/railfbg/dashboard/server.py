@@ -386,7 +386,7 @@ class _Handler(BaseHTTPRequestHandler):
 
     def health(self, args: list[str], params: dict[str, list[str]]) -> None:
         api._only(params, set())
-        seq, count, label_n = self.app.view.version()
+        seq, count, label_n, maps = self.app.view.version()
         self.send_json(
             200,
             {
@@ -394,6 +394,7 @@ class _Handler(BaseHTTPRequestHandler):
                 "alerts": count,
                 "seq": seq,
                 "labels": label_n,
+                "maps": dict(maps),
                 "auth_required": self.app.auth_required,
                 "marking": self.app.marking,
                 "auth_scheme": "basic"
@@ -418,6 +419,9 @@ class _Handler(BaseHTTPRequestHandler):
     def site(self, args: list[str], params: dict[str, list[str]]) -> None:
         api._only(params, set())
         self.send_json(200, api.get_site(self.app.view.snapshot(), args[0]))
+
+    def features(self, args: list[str], params: dict[str, list[str]]) -> None:
+        self.send_json(200, api.list_features(self.app.view.snapshot(), params))
 
     def labels(self, args: list[str], params: dict[str, list[str]]) -> None:
         self.send_json(200, api.list_labels(self.app.view, params))
@@ -477,8 +481,16 @@ class _Handler(BaseHTTPRequestHandler):
             end = time.monotonic() + app.config.sse_max_s
 
             def send(counter: int) -> None:
-                seq, count, label_n = feed.version
-                data = json.dumps({"seq": seq, "alerts": count, "labels": label_n, "n": counter})
+                seq, count, label_n, maps = feed.version
+                data = json.dumps(
+                    {
+                        "seq": seq,
+                        "alerts": count,
+                        "labels": label_n,
+                        "maps": dict(maps),
+                        "n": counter,
+                    }
+                )
                 self.wfile.write(f"retry: 2000\nevent: change\ndata: {data}\n\n".encode())
                 self.wfile.flush()
 
@@ -502,6 +514,7 @@ _API_GET: dict[str, _Route] = {
     "health": _Handler.health,
     "alerts": _Handler.alerts,
     "sites": _Handler.sites,
+    "features": _Handler.features,
     "labels": _Handler.labels,
     "events": _Handler.events,
     "openapi.json": _Handler.openapi,
