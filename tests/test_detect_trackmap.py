@@ -443,6 +443,16 @@ def test_coverage_counts_the_runs_over_each_stretch_and_round_trips(tmp_path: Pa
             TrackMap.load(tmp_path / "bad.json")
 
 
+def test_a_new_site_counts_the_runs_that_passed_it_before() -> None:
+    tm = TrackMap()
+    for _ in range(3):
+        tm.observe([], (0.0, 100.0), rail="left")
+    tm.observe([Observation(30.0, np.zeros(4), "none", "left")], (0.0, 100.0), rail="left")
+    (site,) = tm.sites
+    assert (site.runs_seen, site.runs_passed) == (1, 4)
+    assert site.confidence == pytest.approx(1 / 5)
+
+
 def test_coverage_stays_bounded_and_never_overclaims(monkeypatch: pytest.MonkeyPatch) -> None:
     import railfbg.detect.trackmap as trackmap
 

@@ -520,7 +520,8 @@ class TrackMap:
             found = self.near(o.position_m, o.rail)
             if found is None:
                 s = Site(float(o.position_m), o.rail, "feature", "learned")
-                s.runs_passed = 1
+                # Every run the coverage counts here passed it, seeing nothing (and this one).
+                s.runs_passed = max(1, self.passes_at(s.chainage_m, rail))
                 self._insert(s)
                 created.add(id(s))
             else:
