@@ -31,6 +31,9 @@ MAX_SPEED_MPS = 200.0
 MAX_FS_HZ = 1e7
 MAX_ACCEL_MPS2 = 1e6
 MAX_VERSION = 1000
+# ``known_site_m`` is within a track map's matching tolerance (metres, a few); this bound only
+# keeps nonsense out.
+MAX_KNOWN_SITE_M = 1000.0
 # A newer writer's extra fields are kept, within reason: how many, and how deeply nested.
 MAX_EXTRA_FIELDS = 32
 MAX_EXTRA_DEPTH = 8

@@ -43,8 +43,21 @@ from typing import Any, cast
 
 import zenoh
 
-from railfbg.alerts.bounds import ID_PATTERN, MAX_PAYLOAD_BYTES, PERMANENT_REASONS
+from railfbg.alerts.bounds import _SEGMENT, ID_PATTERN, MAX_PAYLOAD_BYTES, PERMANENT_REASONS
+from railfbg.alerts.fleetmap import (
+    NOTICE_SCHEMA,
+    TRACKMAP_PREFIX,
+    FleetMaps,
+    trackmap_key,
+    version_key,
+)
 from railfbg.alerts.link import LinkConfig
+from railfbg.alerts.observations import (
+    SiteBatch,
+    is_sites_key,
+    parse_site_batch,
+    parse_sites_key,
+)
 from railfbg.alerts.schema import (
     Alert,
     AlertError,
@@ -86,6 +99,9 @@ class CollectorConfig:
     queue_max: int = 200_000
     queue_max_bytes: int = 32 << 20
     site_radius_m: float = 5.0
+    labels_interval_s: float = 1.0
+    """How often (s) new dashboard labels are folded into the fleet maps (and at every
+    track-map query)."""
 
 
 @dataclass
@@ -103,6 +119,11 @@ class CollectorStats:
     store_errors: int = 0
     worker_errors: int = 0
     nacked: int = 0
+    sites_stored: int = 0
+    """Site-observation parts stored and folded into a fleet map."""
+    sites_duplicates: int = 0
+    trackmap_queries: int = 0
+    trackmap_notices: int = 0
     rejected: dict[str, int] = field(default_factory=dict)
 
     @property
@@ -141,6 +162,10 @@ class Collector:
         self._stats_lock = threading.Lock()
         self.last_error: str | None = None
         self.store = AlertStore(config.db_path)
+        self.fleet_maps = FleetMaps(config.db_path)
+        self._version_pubs: dict[str, zenoh.Publisher] = {}
+        self._next_labels = 0.0
+        self._notices: set[str] = set()  # fleets whose notice the worker is to put
         self._queue: queue.Queue[_Item] = queue.Queue(maxsize=config.queue_max)
         self._queued_bytes = 0
         # Rejections decided on zenoh's threads (oversized), for the worker to count and store;
@@ -155,6 +180,7 @@ class Collector:
             self._session.declare_queryable(f"{HISTORY_PREFIX}/**", self._on_history),
             self._session.declare_queryable(f"{SITES_PREFIX}/**", self._on_sites),
             self._session.declare_queryable(f"{STATS_PREFIX}/{config.name}", self._on_stats),
+            self._session.declare_queryable(f"{TRACKMAP_PREFIX}/*", self._on_trackmap),
         ]
         self._thread = threading.Thread(target=self._run, name="railfbg-collector", daemon=True)
         self._thread.start()
@@ -230,6 +256,34 @@ class Collector:
         if not is_put:
             raise AlertError("not_put", f"{key}: a delete is not an alert")
         fleet, vehicle, side = parse_alert_key(key)
+        used = self._verify(key, fleet, vehicle, payload, att)
+        alert = parse_alert(payload)
+        if (alert.fleet, alert.vehicle, alert.side) != (fleet, vehicle, side):
+            raise AlertError(
+                "key_mismatch",
+                f"alert {alert.id} says {alert.fleet}/{alert.vehicle}/{alert.side}, key {key}",
+            )
+        return alert, used
+
+    def _validate_sites(
+        self, key: str, payload: bytes, att: bytes | None, is_put: bool
+    ) -> tuple[SiteBatch, bytes | None]:
+        """Site observations (railfbg.alerts.observations), checked like an alert."""
+        if not is_put:
+            raise AlertError("not_put", f"{key}: a delete is not site observations")
+        fleet, vehicle = parse_sites_key(key)
+        used = self._verify(key, fleet, vehicle, payload, att)
+        batch = parse_site_batch(payload)
+        if (batch.fleet, batch.vehicle) != (fleet, vehicle):
+            raise AlertError(
+                "key_mismatch", f"sites {batch.id} say {batch.fleet}/{batch.vehicle}, key {key}"
+            )
+        return batch, used
+
+    def _verify(
+        self, key: str, fleet: str, vehicle: str, payload: bytes, att: bytes | None
+    ) -> bytes | None:
+        """The secret that signed ``payload`` on ``key`` (None: an unsigned collector)."""
         if len(payload) > MAX_PAYLOAD_BYTES:
             raise AlertError("oversized", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
         keys = self.config.keys
@@ -245,18 +299,15 @@ class Collector:
                     break
             else:
                 raise AlertError("bad_signature", f"{key}: missing or wrong HMAC")
-        alert = parse_alert(payload)
-        if (alert.fleet, alert.vehicle, alert.side) != (fleet, vehicle, side):
-            raise AlertError(
-                "key_mismatch",
-                f"alert {alert.id} says {alert.fleet}/{alert.vehicle}/{alert.side}, key {key}",
-            )
-        return alert, used
+        return used
 
     def _process(self, items: list[_Item]) -> None:
         good: list[Alert] = []
         raw: list[bytes] = []
         signed_with: list[bytes | None] = []
+        sites: list[SiteBatch] = []
+        sites_raw: list[bytes] = []
+        sites_signed: list[bytes | None] = []
         rejections: list[_Rejection] = []
         nacks: dict[tuple[str, str], list[dict[str, str]]] = {}
         rejections.extend(self._take_early())
@@ -265,6 +316,17 @@ class Collector:
             if not key:
                 continue  # a wake-up marker
             n_received += 1
+            if is_sites_key(key):
+                try:
+                    batch, used = self._validate_sites(key, payload, att, is_put)
+                    sites.append(batch)
+                    sites_raw.append(payload)
+                    sites_signed.append(used)
+                except Exception as exc:  # the guard, as for alerts
+                    reason, detail = _reason(exc)
+                    rejections.append((key, reason, detail, len(payload)))
+                    self._nack_for(key, payload, reason, nacks)
+                continue
             try:
                 alert, used = self._validate(key, payload, att, is_put)
                 good.append(alert)
@@ -286,6 +348,15 @@ class Collector:
         for a, ok, used in zip(good, fresh, signed_with, strict=True):
             if ok is not None:
                 acks.setdefault((a.fleet, a.vehicle, used), []).append(a.id)
+        if sites:
+            # Stored and folded in one commit before the ack, like the alerts; a store error
+            # raises out of here (nothing acked: the cars send again).
+            new = self.fleet_maps.add(sites, sites_raw)
+            self.stats.sites_stored += sum(new)
+            self.stats.sites_duplicates += len(new) - sum(new)
+            for b, used in zip(sites, sites_signed, strict=True):
+                acks.setdefault((b.fleet, b.vehicle, used), []).append(b.id)
+            self._notify(sorted({b.fleet for b, f in zip(sites, new, strict=True) if f}))
         for (fleet, vehicle, used), ids in acks.items():
             self._ack(fleet, vehicle, ids, nacks.pop((fleet, vehicle), []), used)
         for (fleet, vehicle), refused in nacks.items():
@@ -328,7 +399,10 @@ class Collector:
         if reason not in PERMANENT_REASONS:
             return
         try:
-            fleet, vehicle, _ = parse_alert_key(key)
+            if is_sites_key(key):
+                fleet, vehicle = parse_sites_key(key)
+            else:
+                fleet, vehicle, _ = parse_alert_key(key)
             # The id, if the payload is JSON enough to say one (it was refused: parse again,
             # bounded by the size check, guarded like the first time).
             d = json.loads(payload) if len(payload) <= MAX_PAYLOAD_BYTES else None
@@ -398,8 +472,50 @@ class Collector:
         self.stats.nacked += len(rejected)
         self.stats.ack_messages += 1
 
+    def _notify(self, fleets: list[str]) -> None:
+        """Put a version notice for each fleet whose map changed (best effort: a car that
+        misses one fetches at its next start)."""
+        versions = self.fleet_maps.versions()
+        for fleet in fleets:
+            key = version_key(fleet)
+            msg = {"schema": NOTICE_SCHEMA, "fleet": fleet, "map_version": versions.get(fleet)}
+            try:
+                pub = self._version_pubs.get(key)
+                if pub is None:
+                    pub = self._session.declare_publisher(
+                        key, reliability=zenoh.Reliability.RELIABLE
+                    )
+                    self._version_pubs[key] = pub
+                pub.put(json.dumps(msg, separators=(",", ":")))
+                self.stats.trackmap_notices += 1
+            except Exception as exc:
+                self._error(f"trackmap notice {key}: {exc}")
+
+    def fold_labels(self) -> list[str]:
+        """Fold new dashboard labels into the fleet maps now and notify the cars; the fleets
+        changed. (The worker does this every ``labels_interval_s``.)"""
+        changed = self.fleet_maps.fold_labels()
+        self._notify(changed)
+        return changed
+
+    def _labels_due(self) -> None:
+        with self._stats_lock:
+            pending, self._notices = sorted(self._notices), set()
+        if pending:
+            self._notify(pending)
+        now = time.monotonic()
+        if now < self._next_labels:
+            return
+        self._next_labels = now + self.config.labels_interval_s
+        try:
+            self.fold_labels()
+        except (sqlite3.Error, OSError, ValueError) as exc:
+            self.stats.store_errors += 1
+            self._error(f"fold labels {self.config.db_path}: {exc}")
+
     def _run(self) -> None:
         while not self._stop.is_set():
+            self._labels_due()
             try:
                 first = self._queue.get(timeout=0.1)
             except queue.Empty:
@@ -479,6 +595,38 @@ class Collector:
             if zenoh.KeyExpr(key).intersects(query.key_expr):
                 query.reply(key, json.dumps(asdict(s), separators=(",", ":")))
 
+    def _on_trackmap(self, query: zenoh.Query) -> None:
+        """Reply the fleet's map (railfbg.alerts.fleetmap) on ``railfbg/trackmap/<fleet>``,
+        signed with the vehicle's secret when the query says ``?vehicle=<id>`` and the
+        collector has its key; no map yet: an error reply saying so."""
+        self.stats.trackmap_queries += 1
+        try:
+            fleet = str(query.key_expr)[len(TRACKMAP_PREFIX) + 1 :]
+            if not _SEGMENT.match(fleet):
+                raise ValueError(f"{fleet!r} is not a fleet id")
+            params = dict(cast("Iterable[tuple[str, str]]", query.parameters))
+            vehicle = params.get("vehicle", "")
+            with contextlib.suppress(sqlite3.Error, OSError, ValueError):
+                # A query sees every mark made so far; the notices go from the worker (no
+                # declaring on zenoh's callback thread).
+                changed = self.fleet_maps.fold_labels()
+                if changed:
+                    with self._stats_lock:
+                        self._notices.update(changed)
+                    self._wake_worker()
+            payload = self.fleet_maps.reply(fleet)
+        except (ValueError, OSError, sqlite3.Error) as exc:
+            self.stats.query_errors += 1
+            query.reply_err(f"{query.selector}: {exc}")
+            return
+        if payload is None:
+            query.reply_err(f"no track map for fleet {fleet} yet")
+            return
+        key = trackmap_key(fleet)
+        secret = (self.config.keys or {}).get(f"{fleet}/{vehicle}") if vehicle else None
+        att = None if secret is None else sign(secret, key, payload)
+        query.reply(key, payload, attachment=att)
+
     def _on_stats(self, query: zenoh.Query) -> None:
         key = f"{STATS_PREFIX}/{self.config.name}"
         query.reply(key, json.dumps(self.stats_dict(), separators=(",", ":")))
@@ -520,6 +668,7 @@ class Collector:
             self._session.close()  # type: ignore[no-untyped-call]
         if not self._thread.is_alive():
             self.store.close()
+            self.fleet_maps.close()
 
     def __enter__(self) -> Collector:
         return self

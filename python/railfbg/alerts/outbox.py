@@ -19,6 +19,10 @@ reason: kept, counted in health, listed by ``railfbg alerts --dead-letters --out
 back by ``--requeue`` once the cause is fixed; never resent on its own. An ack of its id (some
 wayside stored it after all) removes it from there too.
 
+Site observations (railfbg.alerts.observations) share the outbox as rows of kind ``sites``: the
+same durability, resends and acks; when the outbox is full they are the first to go (oldest
+first, counted as ``dropped_sites``), before any crack.
+
 Every alert is checked by :func:`~railfbg.alerts.schema.validate_for_outbox` (the collector's
 own parser, on the alert's own bytes) before it is committed.
 """
@@ -81,6 +85,16 @@ class Pending:
 
 
 @dataclass(frozen=True)
+class Row:
+    """A message to commit: its id, kind ("crack", "break" or "sites"), key and payload."""
+
+    id: str
+    kind: str
+    key: str
+    payload: bytes
+
+
+@dataclass(frozen=True)
 class OutboxStats:
     """What the outbox holds and has dropped (counts since the file was created)."""
 
@@ -92,6 +106,9 @@ class OutboxStats:
     dropped_break: int
     refused_crack: int
     dead_letters: int = 0
+    sites: int = 0
+    """Site-observation rows held."""
+    dropped_sites: int = 0
 
 
 @dataclass(frozen=True)
@@ -134,6 +151,9 @@ class Outbox:
             self._breaks: int = self._db.execute(
                 "SELECT COUNT(*) FROM outbox WHERE kind='break'"
             ).fetchone()[0]
+            self._sites: int = self._db.execute(
+                "SELECT COUNT(*) FROM outbox WHERE kind='sites'"
+            ).fetchone()[0]
         except sqlite3.Error as exc:
             raise OSError(f"outbox {self.path}: cannot open: {exc}") from None
         self._lock = threading.Lock()
@@ -155,6 +175,18 @@ class Outbox:
 
     def _make_room(self, kind: str) -> bool:
         """Evict one row per the policy; False if the new alert itself must be refused."""
+        if self._sites:
+            (seq,) = self._db.execute(
+                "SELECT seq FROM outbox WHERE kind='sites' ORDER BY seq LIMIT 1"
+            ).fetchone()
+            self._db.execute("DELETE FROM outbox WHERE seq=?", (seq,))
+            self._bump("dropped_sites")
+            self._depth -= 1
+            self._sites -= 1
+            return True
+        if kind == "sites":
+            self._bump("dropped_sites")
+            return False  # observations never push out an alert
         if self._breaks < self._depth:
             (seq,) = self._db.execute(
                 "SELECT seq FROM outbox WHERE kind='crack' ORDER BY seq LIMIT 1"
@@ -182,16 +214,22 @@ class Outbox:
         time (the caller publishes right after the commit) and ``due_ns`` is when they may be sent
         again. AlertError (nothing committed) if one of them is not a valid alert.
         """
-        now = time.time_ns()
-        held: list[Alert] = []
         for a in alerts:
             validate_for_outbox(a)
-        payloads = [(a, a.to_json()) for a in alerts]
+        rows = [Row(a.id, a.kind, a.key, a.to_json()) for a in alerts]
+        held = {r.id for r in self.add_rows(rows, sent_ns, due_ns)}
+        return [a for a in alerts if a.id in held]
+
+    def add_rows(self, rows: Sequence[Row], sent_ns: int | None = None, due_ns: int = 0) -> list[Row]:
+        """:meth:`add` for rows already encoded (site observations: kind ``sites``); the
+        caller has validated them. Returns those now held."""
+        now = time.time_ns()
+        held: list[Row] = []
         with self._lock:
-            depth, breaks = self._depth, self._breaks
+            depth, breaks, sites = self._depth, self._breaks, self._sites
             try:
                 self._db.execute("BEGIN IMMEDIATE")
-                for a, payload in payloads:
+                for a in rows:
                     if self._depth >= self.capacity and not self._make_room(a.kind):
                         continue
                     cur = self._db.execute(
@@ -201,7 +239,7 @@ class Outbox:
                             a.id,
                             a.kind,
                             a.key,
-                            payload,
+                            a.payload,
                             now,
                             sent_ns or 0,
                             int(bool(sent_ns)),
@@ -211,13 +249,14 @@ class Outbox:
                     if cur.rowcount:
                         self._depth += 1
                         self._breaks += a.kind == "break"
+                        self._sites += a.kind == "sites"
                         held.append(a)
                 self._db.execute("COMMIT")
             except BaseException as exc:
                 # Keep the in-memory counts equal to what is on disk.
                 if self._db.in_transaction:
                     self._db.execute("ROLLBACK")
-                self._depth, self._breaks = depth, breaks
+                self._depth, self._breaks, self._sites = depth, breaks, sites
                 if isinstance(exc, sqlite3.Error):
                     # The caller must know these alerts are NOT durable (disk full, I/O error).
                     raise OSError(f"outbox {self.path}: cannot commit: {exc}") from None
@@ -232,12 +271,13 @@ class Outbox:
         with self._lock:
             self._db.execute("BEGIN IMMEDIATE")
             try:
-                removed = breaks = 0
+                removed = breaks = sites = 0
                 for i in ids:
                     row = self._db.execute("DELETE FROM outbox WHERE id=? RETURNING kind", (i,))
                     for (kind,) in row.fetchall():
                         removed += 1
                         breaks += kind == "break"
+                        sites += kind == "sites"
                 self._db.executemany("DELETE FROM dead_letters WHERE id=?", [(i,) for i in ids])
                 self._db.execute("COMMIT")
             except BaseException:
@@ -245,6 +285,7 @@ class Outbox:
                 raise
             self._depth -= removed
             self._breaks -= breaks
+            self._sites -= sites
         return removed
 
     def due(self, now_ns: int, limit: int) -> list[Pending]:
@@ -282,7 +323,7 @@ class Outbox:
         if not refused:
             return 0
         now = time.time_ns()
-        moved = breaks = 0
+        moved = breaks = sites = 0
         with self._lock:
             self._db.execute("BEGIN IMMEDIATE")
             try:
@@ -302,6 +343,7 @@ class Outbox:
                     )
                     moved += 1
                     breaks += row[2] == "break"
+                    sites += row[2] == "sites"
                 self._bump("dead_lettered", moved)
                 self._db.execute("COMMIT")
             except BaseException:
@@ -309,6 +351,7 @@ class Outbox:
                 raise
             self._depth -= moved
             self._breaks -= breaks
+            self._sites -= sites
         return moved
 
     def dead_letters(self, limit: int = 10_000) -> list[DeadLetter]:
@@ -356,6 +399,7 @@ class Outbox:
                     if cur.rowcount:  # else the outbox holds that id already
                         self._depth += 1
                         self._breaks += kind == "break"
+                        self._sites += kind == "sites"
                         n += 1
                 self._db.execute("COMMIT")
             except BaseException:
@@ -383,4 +427,6 @@ class Outbox:
             dropped_break=int(counters.get("dropped_break", 0)),
             refused_crack=int(counters.get("refused_crack", 0)),
             dead_letters=int(dead),
+            sites=self._sites,
+            dropped_sites=int(counters.get("dropped_sites", 0)),
         )

@@ -42,7 +42,8 @@ import zenoh
 
 from railfbg.alerts.bounds import ID_PATTERN, PERMANENT_REASONS, SIDES
 from railfbg.alerts.link import LinkConfig
-from railfbg.alerts.outbox import POLICY, Outbox
+from railfbg.alerts.observations import SITES_SEGMENT, SiteBatch, sites_key
+from railfbg.alerts.outbox import POLICY, Outbox, Row
 from railfbg.alerts.schema import (
     Alert,
     ack_key,
@@ -144,6 +145,9 @@ class Publisher:
         # Called on the publisher's thread for each heartbeat: more to report (the edge's
         # engine, vehicle-bus and detector counters), under "edge".
         self.health_extra: Callable[[], dict[str, Any]] | None = None
+        # More subscriptions on the session (the track map's version notices), declared again
+        # whenever the session is (re)opened.
+        self._subscriptions: list[tuple[str, Callable[[zenoh.Sample], None]]] = []
         self._try_open()
         self._thread = threading.Thread(target=self._run, name="railfbg-publisher", daemon=True)
         self._thread.start()
@@ -176,6 +180,14 @@ class Publisher:
             self._entities.append(
                 pub.declare_matching_listener(functools.partial(self._on_matching, side))
             )
+        # Site observations (railfbg.alerts.observations): same path, their own key.
+        pubs[SITES_SEGMENT] = session.declare_publisher(
+            sites_key(cfg.fleet, cfg.vehicle),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.DATA,
+            reliability=zenoh.Reliability.RELIABLE,
+            encoding=zenoh.Encoding.APPLICATION_JSON,
+        )
         self._health_pub = session.declare_publisher(
             health_key(cfg.fleet, cfg.vehicle),
             congestion_control=zenoh.CongestionControl.DROP,
@@ -183,9 +195,38 @@ class Publisher:
             reliability=zenoh.Reliability.BEST_EFFORT,
             encoding=zenoh.Encoding.APPLICATION_JSON,
         )
+        for key, callback in list(self._subscriptions):
+            self._entities.append(session.declare_subscriber(key, callback))
         with self._lock:
             self._session, self._pubs = session, pubs
         return True
+
+    def subscribe(self, key: str, callback: Callable[[zenoh.Sample], None]) -> None:
+        """Subscribe ``callback`` to ``key`` on the publisher's session, now if it is open and
+        again whenever it opens (called on zenoh's threads: it must not block or raise)."""
+        with self._lock:
+            self._subscriptions.append((key, callback))
+            session = self._session
+        if session is not None:
+            self._entities.append(session.declare_subscriber(key, callback))
+
+    def query(self, selector: str, timeout_s: float) -> list[tuple[str, bytes, bytes | None]]:
+        """The replies to a zenoh query on the session (key, payload, attachment), error
+        replies left out; OSError if there is no session (the wayside out of reach)."""
+        session = self._session
+        if session is None:
+            raise OSError(self.last_error or "no zenoh session")
+        out: list[tuple[str, bytes, bytes | None]] = []
+        try:
+            for reply in session.get(selector, timeout=timeout_s):
+                ok = reply.ok
+                if ok is None:
+                    continue
+                att = ok.attachment.to_bytes() if ok.attachment is not None else None
+                out.append((str(ok.key_expr), ok.payload.to_bytes(), att))
+        except Exception as exc:  # zenoh.ZError: the session closed under us
+            raise OSError(f"zenoh get {selector}: {exc}") from None
+        return out
 
     def _on_matching(self, side: str, status: zenoh.MatchingStatus) -> None:
         self._side_matching[side] = bool(status.matching)
@@ -294,6 +335,22 @@ class Publisher:
                     self._inflight[a.id] = timeout
         return len(held)
 
+    def publish_sites(self, batches: Sequence[SiteBatch]) -> int:
+        """Commit a run's site observations (one transaction), then publish each part; count
+        held. They are acked, resent and dead-lettered like alerts (module doc)."""
+        for b in batches:
+            if b.fleet != self.config.fleet or b.vehicle != self.config.vehicle:
+                raise ValueError(f"site observations {b.id} are for {b.fleet}/{b.vehicle}")
+        rows = [Row(b.id, "sites", b.key, b.to_json()) for b in batches]
+        now = time.time_ns()
+        held = self.outbox.add_rows(rows, sent_ns=now, due_ns=now + self._backoff_ns(1))
+        timeout = time.monotonic() + self.config.resend_interval_s
+        for r in held:
+            if self._send(r.key, r.payload):
+                with self._lock:
+                    self._inflight[r.id] = timeout
+        return len(held)
+
     def _backoff_ns(self, attempts: int) -> int:
         """Wait after the ``attempts``-th send: capped doubling, second half random (ns)."""
         cfg = self.config
@@ -370,6 +427,8 @@ class Publisher:
                 "dropped_break": st.dropped_break,
                 "refused_crack": st.refused_crack,
                 "dead_letters": st.dead_letters,
+                "sites": st.sites,
+                "dropped_sites": st.dropped_sites,
                 "policy": POLICY,
             },
             "last_error": self.last_error,

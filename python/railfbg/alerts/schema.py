@@ -48,6 +48,7 @@ from railfbg.alerts.bounds import (
     MAX_EXTRA_DEPTH,
     MAX_EXTRA_FIELDS,
     MAX_FS_HZ,
+    MAX_KNOWN_SITE_M,
     MAX_ODOMETER_M,
     MAX_PAYLOAD_BYTES,
     MAX_SPEED_MPS,
@@ -152,6 +153,9 @@ class Alert:
     extra: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
     stage: str = "final"
     revises: str | None = None
+    known_site_m: float | None = None
+    """Distance (m, >= 0) from the alert to the nearest benign site the car's track map held
+    within its matching tolerance; None when there was none or the car has no map."""
 
     @staticmethod
     def new(
@@ -172,6 +176,7 @@ class Alert:
         alert_id: str | None = None,
         stage: str = "final",
         revises: str | None = None,
+        known_site_m: float | None = None,
     ) -> Alert:
         """Build and validate an alert; ``detected_ns`` defaults to now (UTC ns)."""
         alert = Alert(
@@ -189,6 +194,7 @@ class Alert:
             excerpt=excerpt or Excerpt(fs_hz=1000.0, t0_ns=0),
             stage=stage,
             revises=revises,
+            known_site_m=None if known_site_m is None else float(known_site_m),
         )
         # Validate by the same code the collector runs, on the same bytes, so the edge never
         # queues what the wayside would refuse (and the excerpt is float32 as it will arrive).
@@ -239,6 +245,8 @@ class Alert:
         )
         if self.revises is not None:
             d["revises"] = self.revises
+        if self.known_site_m is not None:
+            d["known_site_m"] = self.known_site_m
         return d
 
     def to_json(self) -> bytes:
@@ -348,7 +356,7 @@ def _lifecycle(
 _KNOWN_FIELDS = frozenset(
     {"schema", "version", "id", "fleet", "vehicle", "side", "kind", "score", "detected_ns",
      "position", "speed_mps", "model_version", "threshold_version", "excerpt", "stage",
-     "revises"}
+     "revises", "known_site_m"}
 )  # fmt: skip
 
 
@@ -433,6 +441,9 @@ def alert_from_dict(d: Any, *, stored: bool = False) -> Alert:
         raise AlertError("bad_field", f"speed_mps must be >= 0, got {speed}")
     excerpt = _excerpt(d)
     stage, revises = _lifecycle(d, alert_id, id_pattern)
+    known_site = _number(d, "known_site_m", optional=True, bound=MAX_KNOWN_SITE_M)
+    if known_site is not None and known_site < 0:
+        raise AlertError("bad_field", f"known_site_m must be >= 0, got {known_site}")
     extra = {k: v for k, v in d.items() if k not in _KNOWN_FIELDS}
     if len(extra) > MAX_EXTRA_FIELDS:
         raise AlertError("bad_field", f"{len(extra)} unknown fields > {MAX_EXTRA_FIELDS}")
@@ -455,6 +466,7 @@ def alert_from_dict(d: Any, *, stored: bool = False) -> Alert:
         extra=extra,
         stage=stage,
         revises=revises,
+        known_site_m=known_site,
     )
 
 

@@ -72,9 +72,14 @@ class RunMemory:
         self._held: list[Event] = []
         self._by_start: dict[int, int] = {}
         self._alarms: list[tuple[float, str]] = []  # odometer m, kind
+        self._alarm_candidates: list[int] = []  # the candidate of each alarm (set_aside)
         self._span: list[float] = []
         self._changes: list[Event] = []  # change events of candidates the network called none
         self.alignment: Alignment = IDENTITY
+        self.record: tuple[
+            list[Observation], tuple[float, float] | None, list[tuple[float, str, str]]
+        ] = ([], None, [])
+        """What :meth:`finish` gave (or would give) the map."""
 
     def seen(self, c: Candidate, kind: str, t: float, position_m: float) -> None:
         """The back end's observer: one closed candidate at odometer ``position_m`` (m)."""
@@ -139,12 +144,23 @@ class RunMemory:
                 known = like and trusted(site)
             if not known:
                 self._alarms.append((e.position_m, e.kind))
+                self._alarm_candidates.append(e.candidate)
             out.append(dataclasses.replace(e, position_m=pos, known=known, change=change))
         return out
 
-    def finish(self, now: float | None = None) -> list[Event]:
+    def set_aside(self, candidate: int) -> None:
+        """The caller did not report the alarm of ``candidate`` (the edge's two-rail pairing
+        set it aside as a feature across both rails): its site is not made a defect site."""
+        keep = [i for i, c in enumerate(self._alarm_candidates) if c != candidate]
+        self._alarms = [self._alarms[i] for i in keep]
+        self._alarm_candidates = [self._alarm_candidates[i] for i in keep]
+
+    def finish(self, now: float | None = None, learn: bool = True) -> list[Event]:
         """End of the run: the map learns what the run saw (module doc). Returns the events
-        held (``defer``), judged on the whole run's alignment, else []."""
+        held (``defer``), judged on the whole run's alignment, else []. ``learn`` False: the
+        map is left as it is and what it would learn is kept in :attr:`record` (observations,
+        span, alarms: the arguments of :meth:`TrackMap.observe`), for a caller that joins
+        several runs' records into one (the edge's two rails) or sends them on."""
         if self._marks.size and self._odo:
             self.alignment = align(self._odo, self._marks)
         held: list[Event] = []
@@ -161,5 +177,7 @@ class RunMemory:
             lo, hi = fix(min(self._span)), fix(max(self._span))
             span = (float(lo), float(hi))
         alarms = [(float(fix(x)), k, self.rail) for x, k in self._alarms]
-        self.map.observe(obs, span, alarms, time.time() if now is None else now)
+        self.record = (obs, span, alarms)
+        if learn:
+            self.map.observe(obs, span, alarms, time.time() if now is None else now)
         return held

@@ -43,7 +43,30 @@ def check(cfg: EdgeConfig) -> CheckReport:
     _source(cfg, rep)
     _alerts(cfg, rep)
     _vehicle(cfg, rep)
+    _track_map(cfg, rep)
     return rep
+
+
+def _track_map(cfg: EdgeConfig, rep: CheckReport) -> None:
+    tc = cfg.track_map
+    if tc is None:
+        return
+    where = f"{cfg.source_file}: track_map.path"
+    if not tc.path.exists():
+        folder = tc.path.parent
+        if not folder.is_dir() or not os.access(folder, os.W_OK):
+            rep.problems.append(f"{where}: folder {folder} does not exist or is not writable")
+        else:
+            rep.notes.append(f"track map {tc.path}: none yet (made at the first run's end)")
+        return
+    from railfbg.detect.trackmap import TrackMap, TrackMapError
+
+    try:
+        tm = TrackMap.load(tc.path)
+    except TrackMapError as exc:
+        rep.problems.append(f"{where}: {exc}")
+        return
+    rep.notes.append(f"track map {tc.path}: {len(tm)} sites, {len(tm.defects())} defect sites")
 
 
 def _calibration(cfg: EdgeConfig, rep: CheckReport) -> int | None:

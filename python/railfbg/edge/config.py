@@ -33,6 +33,12 @@ Example (every table but ``[interrogator]`` and ``[alerts]`` is optional)::
     mode = "client"
     connect = ["tcp/10.0.0.1:7447"]
 
+    [track_map]                            # absent: no track memory (every run meets the line anew)
+    path = "/var/lib/railfbg/trackmap.json"  # created at the first run's end
+    left_rail = "left"                     # the rail each axle-box side runs over
+    right_rail = "right"
+    fetch = true                           # get the fleet's map from the wayside (default: with a link)
+
     [health]
     interval_s = 1.0
 
@@ -111,6 +117,17 @@ class AlertsSection:
 
 
 @dataclass(frozen=True)
+class TrackMapSection:
+    """``[track_map]``: the car's map file, the rail under each side, and whether to fetch the
+    fleet's map from the wayside (``railfbg.edge.fleetmap``)."""
+
+    path: Path
+    left_rail: str = "left"
+    right_rail: str = "right"
+    fetch: bool = True
+
+
+@dataclass(frozen=True)
 class EdgeConfig:
     """The whole edge config (see the module doc)."""
 
@@ -123,6 +140,7 @@ class EdgeConfig:
     fixed_speed_mps: float | None = None
     health_interval_s: float = 1.0
     source_file: str = "<dict>"
+    track_map: TrackMapSection | None = None
 
     @classmethod
     def load(cls, path: str | Path, insecure: bool = False) -> EdgeConfig:
@@ -169,7 +187,7 @@ class EdgeConfig:
             return dict(raw)
 
         top = {"fleet", "vehicle", "interrogator", "detector", "vehicle_can", "speed", "alerts",
-               "health"}  # fmt: skip
+               "health", "track_map"}  # fmt: skip
         unknown = sorted(set(data) - top)
         if unknown:
             raise fail(unknown[0], f"unknown table or field (known: {sorted(top)})")
@@ -290,6 +308,21 @@ class EdgeConfig:
                 raise fail("alerts.link", str(exc)) from None
             alerts = AlertsSection(**ra)
 
+        track_map = None
+        if "track_map" in data:
+            rt = section("track_map", TrackMapSection, data["track_map"], ("path",))
+            rt["path"] = path("track_map.path", rt["path"])
+            for name in ("left_rail", "right_rail"):
+                if rt.get(name, "left") not in ("left", "right"):
+                    raise fail(f"track_map.{name}", f"{rt[name]!r}: expected 'left' or 'right'")
+            fetch = rt.get("fetch", alerts is not None)
+            if not isinstance(fetch, bool):
+                raise fail("track_map.fetch", f"{fetch!r} must be true or false")
+            if fetch and alerts is None:
+                raise fail("track_map.fetch", "needs [alerts] (the link to the wayside)")
+            rt["fetch"] = fetch
+            track_map = TrackMapSection(**rt)
+
         health = data.get("health", {})
         if not isinstance(health, dict) or set(health) - {"interval_s"}:
             raise fail("health", "must be a table with interval_s only")
@@ -306,4 +339,5 @@ class EdgeConfig:
             fixed_speed_mps=fixed,
             health_interval_s=float(hi),
             source_file=where,
+            track_map=track_map,
         )

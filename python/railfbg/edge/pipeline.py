@@ -36,6 +36,8 @@ from railfbg.alerts.schema import Alert, Excerpt
 from railfbg.detect.backend import DetectorBackend
 from railfbg.detect.detector import DEFAULT_MODEL, Detector
 from railfbg.detect.events import Event
+from railfbg.detect.memory import RunMemory, trusted
+from railfbg.detect.trackmap import Observation, Site, TrackMap
 from railfbg.edge.engine import FeatureBlock
 
 FloatArray = npt.NDArray[np.float64]
@@ -112,12 +114,17 @@ class TrackOdometry:
 @dataclass
 class SideStats:
     """Per side: samples seen, invalid samples, events by kind, and events set aside because
-    the other rail had the same event at the same moment (a feature across both rails)."""
+    the other rail had the same event at the same moment (a feature across both rails). With a
+    track map: ``known`` events not reported (they match a known benign site), ``changes``
+    reported (a known site's signature grew), early looks not sent because a known benign site
+    is there (``early["known"]``)."""
 
     samples: int = 0
     invalid: int = 0
     events: dict[str, int] = field(default_factory=lambda: {"crack": 0, "break": 0})
     paired: int = 0
+    known: int = 0
+    changes: int = 0
     early: dict[str, int] = field(
         default_factory=lambda: {
             "sent": 0,  # early break alerts sent
@@ -125,8 +132,27 @@ class SideStats:
             "reclassified": 0,  # concluded as a crack
             "withdrawn": 0,  # concluded as no defect or a two-rail feature
             "paired": 0,  # not sent: the other rail had a like impact at the same moment
+            "known": 0,  # not sent: a known benign site of the track map is there
         }
     )
+
+
+RunRecord = tuple[list[Observation], tuple[float, float] | None, list[tuple[float, str, str]]]
+"""One run's record for a track map: observations, span (m) and alarms (position m, kind,
+rail), the arguments of :meth:`TrackMap.observe`."""
+
+
+def nearest_benign(track_map: TrackMap, position_m: float, rail: str) -> Site | None:
+    """The nearest benign site on ``rail`` (either side "" matches any) within the map's
+    tolerance of ``position_m`` (m), or None."""
+    best: Site | None = None
+    for s in track_map.sites:
+        d = abs(s.chainage_m - position_m)
+        if s.is_defect or d > track_map.tolerance_m or (rail and s.rail and s.rail != rail):
+            continue
+        if best is None or d < abs(best.chainage_m - position_m):
+            best = s
+    return best
 
 
 @dataclass(frozen=True)
@@ -183,6 +209,8 @@ class Pipeline:
         pair_window_s: float = 0.02,
         pair_ratio: float = 3.0,
         early: bool = True,
+        track_map: TrackMap | None = None,
+        rails: dict[str, str] | None = None,
     ) -> None:
         if not set(columns) <= set(SIDES) or not columns:
             raise ValueError(f"columns must map some of {SIDES} to engine columns: {columns}")
@@ -215,12 +243,28 @@ class Pipeline:
         self.pair_hold_s = 0.05 + self.pair_window_s
         self.early = bool(early) and detector.early_network is not None
         self.on_detection: Callable[[Detection], None] | None = None
+        if track_map is not None and fc.kind != "event":
+            raise ValueError("a track map needs a model with the candidate detector (kind event)")
+        self.track_map = track_map
+        """The line's sites, shared by both sides (each site carries its rail), or None."""
+        self.rails = {s: (rails or {}).get(s, s) for s in self.columns}
+        """The rail each side's axle box runs over ("left", "right")."""
+        self.runs: list[RunRecord] = []
+        """Runs ended (each :meth:`flush`) whose record the caller has not taken yet."""
+        self._memory: dict[str, RunMemory] = {}
         self._reset_streams()
 
     def _reset_streams(self) -> None:
         self._streams: dict[str, DetectorBackend] = {
             s: self.detector.backend(early=self.early) for s in self.columns
         }
+        self._memory = {}
+        if self.track_map is not None:
+            for s, b in self._streams.items():
+                m = RunMemory(self.track_map, self.detector.features, self.rails[s],
+                              b.odometry.position)  # fmt: skip
+                b.observer = m.seen
+                self._memory[s] = m
         # Early alerts sent, by (side, candidate), until their conclusion.
         self._early_sent: dict[tuple[str, int], Alert] = {}
         self._t0_ns: int | None = None  # Unix ns of the streams' first sample
@@ -265,7 +309,13 @@ class Pipeline:
             self._acc[side].extend(a.tolist())
             # Model units as the engine made them for its cascade: the same f64 product.
             x = a * self.input_scale
-            found = self._streams[side].process(x, block.details[col], speed, position)
+            stream = self._streams[side]
+            found = stream.process(x, block.details[col], speed, position)
+            mem = self._memory.get(side)
+            if mem is not None:
+                mem.span(stream.odometry.position(self._n / self.fs))
+                mem.span(stream.odometry.position((self._n + n - 1) / self.fs))
+                found = mem.annotate(found)
             new += [(side, e, reported) for e in found]
         self._n += n
         return out + self._decide(new, reported, final=False)
@@ -275,8 +325,39 @@ class Pipeline:
         if self._t0_ns is None:
             return []
         end = self._t0_ns / 1e9 + self._n / self.fs
-        new = [(s, e, end) for s in self.columns for e in self._streams[s].flush()]
-        return self._decide(new, end, final=True)
+        new = []
+        for s in self.columns:
+            found = self._streams[s].flush()
+            mem = self._memory.get(s)
+            new += [(s, e, end) for e in (found if mem is None else mem.annotate(found))]
+        out = self._decide(new, end, final=True)
+        self._end_run()
+        return out
+
+    def _end_run(self) -> None:
+        """The run's memories are done: the map learns both rails' record as one run."""
+        if self.track_map is None or not self._memory:
+            return
+        obs: list[Observation] = []
+        alarms: list[tuple[float, str, str]] = []
+        ends: list[float] = []
+        for m in self._memory.values():
+            m.finish(learn=False)
+            o, span, a = m.record
+            obs += o
+            alarms += a
+            ends += [] if span is None else list(span)
+        span = (min(ends), max(ends)) if ends else None
+        self.track_map.observe(obs, span, alarms, now=self._t0_ns / 1e9 + self._n / self.fs)
+        self.runs.append((obs, span, alarms))
+        self._memory = {}
+
+    def map_counts(self) -> dict[str, int]:
+        """The track map's size for health: sites, defect sites and runs (empty: no map)."""
+        tm = self.track_map
+        if tm is None:
+            return {}
+        return {"sites": len(tm), "defects": len(tm.defects()), "runs": tm.runs}
 
     def _decide(
         self, new: list[tuple[str, Event, float]], now_s: float, final: bool
@@ -286,7 +367,7 @@ class Pipeline:
         out = [
             self._early(s, e, now_s)
             for s, e, _ in new
-            if e.stage == "early" and not self._twin(s, e)
+            if e.stage == "early" and not self._twin(s, e) and not self._at_known(s, e)
         ]
         return out + self._pair([x for x in new if x[1].stage != "early"], now_s, final)
 
@@ -303,6 +384,18 @@ class Pipeline:
                 self.stats[side].early["paired"] += 1
                 return True
         return False
+
+    def _at_known(self, side: str, e: Event) -> bool:
+        """Whether an early look is at a benign site the map trusts: it waits for the final
+        judgment (which compares the signature) instead of alerting at once."""
+        mem = self._memory.get(side)
+        if mem is None or self.track_map is None:
+            return False
+        site = self.track_map.near(e.position_m, self.rails[side])
+        if site is None or not trusted(site):
+            return False
+        self.stats[side].early["known"] += 1
+        return True
 
     def _alike(self, a: float, b: float) -> bool:
         """Two rails' impact amplitudes within ``pair_ratio`` of each other."""
@@ -337,11 +430,17 @@ class Pipeline:
         An event waits :attr:`pair_hold_s` for its partner. Amplitudes more than ``pair_ratio``
         apart are not a pair: a break felt through the axle on the other wheel is much weaker
         there, and is still reported. A set-aside event that had an early alert withdraws it."""
-        # A "none" event only withdraws an early alert: it is not a rail event to pair.
+        # A "none" event only withdraws an early alert: it is not a rail event to pair; nor is
+        # a known one (the map holds a benign site like it there).
+        for s, e, _ in new:
+            if e.known:
+                self.stats[s].known += 1
         out = [
-            d for s, e, _ in new if e.kind == "none" and (d := self._conclude(s, e, now_s, True))
+            d
+            for s, e, _ in new
+            if (e.kind == "none" or e.known) and (d := self._conclude(s, e, now_s, True))
         ]
-        pool = self._held + [x for x in new if x[1].kind != "none"]
+        pool = self._held + [x for x in new if x[1].kind != "none" and not x[1].known]
         gone: set[int] = set()
         if self.pair_ratio > 0 and len(self.columns) == 2:
             for i, (si, ei, _) in enumerate(pool):
@@ -358,6 +457,9 @@ class Pipeline:
         self._held = []
         for k, (side, e, rep) in enumerate(pool):
             if k in gone:
+                mem = self._memory.get(side)
+                if mem is not None:
+                    mem.set_aside(e.candidate)  # a feature across both rails, not a defect
                 d = self._conclude(side, e, now_s, withdrawn=True)
             elif final or self.pair_ratio <= 0 or self._alone(side, e, now_s - rep):
                 d = self._conclude(side, e, now_s, withdrawn=False)
@@ -388,6 +490,11 @@ class Pipeline:
         t_ns = t0_ns + round(e.t * 1e9)
         if stage == "final":
             self.stats[side].events[e.kind] = self.stats[side].events.get(e.kind, 0) + 1
+            self.stats[side].changes += bool(e.change)
+        known_site = None
+        if self.track_map is not None and math.isfinite(e.position_m):
+            site = nearest_benign(self.track_map, e.position_m, self.rails[side])
+            known_site = None if site is None else abs(site.chainage_m - e.position_m)
         kind = early.kind if stage == "withdrawn" and early is not None else e.kind
         # The excerpt: the last samples of this side around the event, as far as they reach.
         hist = np.fromiter(self._acc[side], dtype=np.float64)
@@ -415,6 +522,7 @@ class Pipeline:
             excerpt=excerpt,
             stage=stage,
             revises=None if early is None else early.id,
+            known_site_m=known_site,
         )
         d = Detection(alert, side, e, t_ns / 1e9, reported_s, early)
         if self.on_detection is not None:

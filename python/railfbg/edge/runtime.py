@@ -11,6 +11,13 @@ committed, and the publisher gets ``drain_s`` to have them acknowledged (at most
 link does: what is not acked stays in the outbox). After a crash, the next start resends whatever
 the outbox holds. A start that fails half way closes what it opened, so the process can exit.
 Logs are JSON lines on stderr.
+
+Track memory (``[track_map]``): the car's map is read at start (a corrupt file stops the start
+with one line naming it), merged with the fleet's map fetched from the wayside (``fetch``: at
+start, the wayside out of reach is a warning; and whenever the collector announces a new version,
+merged between blocks, railfbg.edge.mapsync), shared by both sides' detectors; a session is one
+run: at its end (the stream's end or a stop by signal) the map learns the run, is written
+atomically, and the run's site observations go to the outbox (railfbg.alerts.observations).
 """
 
 from __future__ import annotations
@@ -25,9 +32,12 @@ from dataclasses import asdict, dataclass, field
 from types import FrameType
 from typing import Any, TextIO
 
+from railfbg.alerts.observations import batches_of_run
 from railfbg.alerts.publisher import Publisher, PublisherConfig
 from railfbg.alerts.schema import AlertError, validate_for_outbox
 from railfbg.alerts.signing import load_secret
+from railfbg.detect.detector import Detector
+from railfbg.detect.trackmap import TrackMap
 from railfbg.edge.config import EdgeConfig
 from railfbg.edge.engine import EndOfStream, Engine, EngineConfig, FeatureBlock
 from railfbg.edge.pipeline import (
@@ -72,6 +82,10 @@ class RunReport:
     published: int = 0
     outbox_depth: int = 0
     drained: bool = True
+    track_map: dict[str, Any] = field(default_factory=dict)
+    """With ``[track_map]``: sites, defects and runs of the map at the end, events known
+    (not reported) and changes reported, site-observation parts queued, the fleet map
+    version merged (0: none)."""
 
 
 class Runtime:
@@ -83,7 +97,10 @@ class Runtime:
         *,
         log: Callable[..., None] | None = None,
         odometry: Odometry | None = None,
+        detector: Detector | None = None,
     ) -> None:
+        """``odometry`` and ``detector`` replace what the config names (a bench's replay,
+        tests of the plumbing with a scorer that is not a model file)."""
         self.config = config
         self.log = log or JsonLog()
         ic = config.interrogator
@@ -91,7 +108,10 @@ class Runtime:
             cal = Calibration.load(ic.calibration)
         except FileNotFoundError:
             raise ValueError(f"{ic.calibration}: no such calibration file") from None
-        detector, version = load_detector(config.detector.model)
+        if detector is None:
+            detector, version = load_detector(config.detector.model)
+        else:
+            version = "given"
         self.engine_config = EngineConfig.for_detector(
             detector,
             source=ic.source,
@@ -120,6 +140,14 @@ class Runtime:
                     f"{config.source_file}: detector.{name} = {col}, but the calibration "
                     f"gives {n_cols} acceleration columns"
                 )
+        self.track_map: TrackMap | None = None
+        tc = config.track_map
+        if tc is not None:
+            # A corrupt file is a TrackMapError (a ValueError) naming it: the start stops.
+            self.track_map = TrackMap.load(tc.path) if tc.path.exists() else TrackMap()
+        self.map_version = 0  # the fleet map version merged into ours (0: none)
+        self.mapsync: Any = None
+        self.sites_queued = 0
         self.pipeline = Pipeline(
             detector,
             fleet=config.fleet,
@@ -129,6 +157,8 @@ class Runtime:
             model_version=version,
             excerpt_s=dc.excerpt_s,
             early=dc.early_alerts,
+            track_map=self.track_map,
+            rails=None if tc is None else {"left": tc.left_rail, "right": tc.right_rail},
         )
         self.publisher: Publisher | None = None
         self.engine: Engine | None = None
@@ -141,7 +171,19 @@ class Runtime:
         if self.vehicle_bus is not None:
             st = self.vehicle_bus.state()
             out["vehicle"] = {"status": st.status, "speed_mps": st.speed_mps}
+        if self.track_map is not None:
+            out["track_map"] = self._map_counts()
         return out
+
+    def _map_counts(self) -> dict[str, Any]:
+        st = self.pipeline.stats.values()
+        return {
+            **self.pipeline.map_counts(),
+            "known": sum(v.known for v in st),
+            "changes": sum(v.changes for v in st),
+            "site_parts_queued": self.sites_queued,
+            "fleet_version": self.map_version,
+        }
 
     def start(self) -> None:
         """Open the publisher, the vehicle bus and the engine (in that order: nothing the
@@ -159,6 +201,9 @@ class Runtime:
             engine.stop()
         if self.vehicle_bus is not None:
             self.vehicle_bus.stop()
+        mapsync, self.mapsync = self.mapsync, None
+        if mapsync is not None:
+            mapsync.close()
         publisher, self.publisher = self.publisher, None
         if publisher is not None:
             publisher.close()
@@ -182,6 +227,9 @@ class Runtime:
             held = len(self.publisher.outbox)
             if held:
                 self.log("outbox_resend", alerts=held)
+            tc = self.config.track_map
+            if tc is not None and tc.fetch:
+                self._start_mapsync(secret)
         if self.vehicle_bus is not None:
             self.vehicle_bus.start()
         self.engine = Engine(self.engine_config)
@@ -192,6 +240,53 @@ class Runtime:
             model=self.pipeline.model_version,
             socket_buffer=self.engine.counters().socket_buffer_bytes,
         )
+
+    def _start_mapsync(self, secret: bytes | None) -> None:
+        from railfbg.edge.mapsync import FleetMapClient
+
+        client = FleetMapClient(self.publisher, self.config.fleet, self.config.vehicle, secret)
+        self.mapsync = client
+        client.start()
+        if client.fetch() is None and client.latest is None:
+            # The car runs on its own map; a notice or the next start brings the fleet's.
+            self.log("trackmap_fetch_failed", warning=client.last_error)
+        self._merge_fleet_map()
+
+    def _merge_fleet_map(self) -> None:
+        """Merge a newer fetched fleet map into ours, in place (the detectors hold it)."""
+        tm, client = self.track_map, self.mapsync
+        if tm is None or client is None:
+            return
+        fm = client.take(self.map_version)
+        if fm is None:
+            return
+        from railfbg.edge.mapsync import merge
+
+        merged = merge(tm, fm)
+        tm.sites, tm.runs = merged.sites, merged.runs
+        self.map_version = fm.version
+        self.log("trackmap_merged", version=fm.version, sites=len(tm), defects=len(tm.defects()))
+
+    def _end_run(self) -> None:
+        """The run is over (the pipeline flushed): write the map, queue the observations."""
+        tc, tm = self.config.track_map, self.track_map
+        if tc is None or tm is None:
+            return
+        try:
+            tm.save(tc.path)
+        except OSError as exc:  # the map stays in memory; the next clean stop tries again
+            self.log("trackmap_save_error", path=str(tc.path), error=str(exc))
+        runs, self.pipeline.runs = self.pipeline.runs, []
+        if self.publisher is None:
+            return
+        for obs, span, alarms in runs:
+            parts = batches_of_run(
+                self.config.fleet, self.config.vehicle, obs, span, alarms, time.time_ns()
+            )
+            try:
+                self.sites_queued += self.publisher.publish_sites(parts)
+            except OSError as exc:
+                self.log("outbox_error", error=str(exc), lost=[b.id for b in parts])
 
     def run(
         self,
@@ -222,18 +317,26 @@ class Runtime:
                 if block is None:
                     continue
                 report.blocks += 1
+                if self.mapsync is not None:
+                    self._merge_fleet_map()
                 found = self.pipeline.process(block)
                 self._emit(found, report)
                 if on_block is not None:
                     on_block(block, found)
             self._emit(self.pipeline.flush(), report)
+            self._end_run()
         finally:
             engine.stop()
             report.engine = asdict(engine.counters())
             report.sides = {s: asdict(v) for s, v in self.pipeline.stats.items()}
+            if self.track_map is not None:
+                report.track_map = self._map_counts()
             if self.vehicle_bus is not None:
                 report.vehicle = asdict(self.vehicle_bus.counters())
                 self.vehicle_bus.stop()
+            mapsync, self.mapsync = self.mapsync, None
+            if mapsync is not None:
+                mapsync.close()
             if self.publisher is not None:
                 report.drained = self.publisher.flush(drain_s)
                 report.published = self.publisher.counters.published

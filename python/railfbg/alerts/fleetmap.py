@@ -1,0 +1,280 @@
+"""The fleet's track map at the wayside: every car's site observations and the staff's marks.
+
+One map per fleet (both rails, every car), in table ``fleet_maps`` of the collector's SQLite file
+(the contract in docs/alerts.md, "Track memory"): ``version`` goes up by one at every change,
+``updated_ns`` is the UTC ns of the change, ``map_json`` is ``TrackMap.to_dict()`` as JSON. Each
+site-observation part a car sends (railfbg.alerts.observations) is stored once by id in
+``site_batches`` and folded into its fleet's map with ``TrackMap.observe`` (a part is one call:
+its observations, its share of the run's span, its alarms); a part seen before is not folded
+again. Dashboard marks (``site_labels``, railfbg.dashboard.labels) are folded by status, each
+label once (``fleet_map_labels`` keeps the highest ``site_labels.n`` folded per fleet):
+"false_alarm" and "known_feature" mark the site known, "repaired" clears a defect site.
+
+Another writer (``railfbg trackmap`` importing into the collector file) may change a row between
+two folds: every fold reads the row inside its write transaction, so it builds on the latest
+version (a map object is kept only while its version is the row's).
+
+What the car is served (:meth:`FleetMaps.reply`): ``{"schema": "railfbg.trackmap.reply",
+"version": 1, "fleet", "map_version", "updated_ns", "map": <TrackMap dict>, "repaired":
+[[odometer_m, labelled_ns], ...]}``: the repairs let a car clear a defect site it still holds
+when the wayside's was cleared after the car last saw it (railfbg.edge.mapsync).
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from railfbg.alerts.observations import SiteBatch
+from railfbg.detect.trackmap import FORMAT, VERSION, Site, TrackMap, TrackMapError
+
+TRACKMAP_PREFIX = "railfbg/trackmap"
+REPLY_SCHEMA = "railfbg.trackmap.reply"
+NOTICE_SCHEMA = "railfbg.trackmap.version"
+
+
+def trackmap_key(fleet: str) -> str:
+    """The collector's queryable for ``fleet``'s map (``?vehicle=<id>``: signed for it)."""
+    return f"{TRACKMAP_PREFIX}/{fleet}"
+
+
+def version_key(fleet: str) -> str:
+    """Where the collector puts a small notice when ``fleet``'s map changes."""
+    return f"{TRACKMAP_PREFIX}/{fleet}/version"
+
+MAX_REPAIRS = 1000
+"""Repairs a reply lists (the latest)."""
+KNOWN_STATUSES = ("false_alarm", "known_feature")
+REPAIRED = "repaired"
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS fleet_maps (
+    fleet TEXT PRIMARY KEY,
+    version INTEGER NOT NULL,
+    updated_ns INTEGER NOT NULL,
+    map_json TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS site_batches (
+    id TEXT PRIMARY KEY,
+    fleet TEXT NOT NULL,
+    vehicle TEXT NOT NULL,
+    run TEXT NOT NULL,
+    part INTEGER NOT NULL,
+    parts INTEGER NOT NULL,
+    time_ns INTEGER NOT NULL,
+    received_ns INTEGER NOT NULL,
+    observations INTEGER NOT NULL,
+    payload BLOB NOT NULL
+);
+CREATE TABLE IF NOT EXISTS fleet_map_labels (fleet TEXT PRIMARY KEY, label_n INTEGER NOT NULL);
+"""
+
+
+def map_from_dict(d: Any, where: str = "track map") -> TrackMap:
+    """A :class:`TrackMap` from ``TrackMap.to_dict()``'s layout; TrackMapError otherwise."""
+    if not isinstance(d, dict) or d.get("format") != FORMAT:
+        raise TrackMapError(f"{where}: not a track map (format is not {FORMAT!r})")
+    if d.get("version") != VERSION:
+        raise TrackMapError(f"{where}: track map version {d.get('version')!r} unsupported")
+    try:
+        return TrackMap(
+            [Site.from_dict(s) for s in d["sites"]],
+            runs=int(d["runs"]),
+            max_sites=int(d["max_sites"]),
+            tolerance_m=float(d["tolerance_m"]),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise TrackMapError(f"{where}: bad track map contents ({exc})") from None
+
+
+class FleetMaps:
+    """The fleet maps in one collector file; thread-safe (one connection, one lock)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        try:
+            self._db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+            self._db.execute("PRAGMA busy_timeout=5000")
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=FULL")
+            self._db.executescript(_SCHEMA)
+        except sqlite3.Error as exc:
+            raise OSError(f"fleet maps {self.path}: {exc}") from None
+        self._lock = threading.Lock()
+        self._cache: dict[str, tuple[int, TrackMap]] = {}
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    # -- reading ---------------------------------------------------------------------------
+
+    def row(self, fleet: str) -> tuple[int, int, str] | None:
+        """(version, updated_ns, map_json) of ``fleet``, None: no map yet."""
+        with self._lock:
+            r = self._db.execute(
+                "SELECT version, updated_ns, map_json FROM fleet_maps WHERE fleet=?", (fleet,)
+            ).fetchone()
+        return None if r is None else (int(r[0]), int(r[1]), str(r[2]))
+
+    def get(self, fleet: str) -> TrackMap | None:
+        """The fleet's map (a copy), None: no map yet."""
+        r = self.row(fleet)
+        return None if r is None else map_from_dict(json.loads(r[2]), f"fleet map {fleet}")
+
+    def versions(self) -> dict[str, int]:
+        with self._lock:
+            rows = self._db.execute("SELECT fleet, version FROM fleet_maps").fetchall()
+        return {str(f): int(v) for f, v in rows}
+
+    def reply(self, fleet: str) -> bytes | None:
+        """What a car is served for ``fleet`` (module doc), None: no map yet."""
+        r = self.row(fleet)
+        if r is None:
+            return None
+        version, updated, map_json = r
+        repaired: list[list[float]] = []
+        with self._lock:
+            if self._has_labels():
+                rows = self._db.execute(
+                    "SELECT odometer_m, labelled_ns FROM site_labels WHERE fleet=? AND status=? "
+                    "ORDER BY n DESC LIMIT ?",
+                    (fleet, REPAIRED, MAX_REPAIRS),
+                ).fetchall()
+                repaired = [[float(o), int(t)] for o, t in rows]
+        head = json.dumps(
+            {
+                "schema": REPLY_SCHEMA,
+                "version": 1,
+                "fleet": fleet,
+                "map_version": version,
+                "updated_ns": updated,
+                "repaired": repaired,
+            },
+            separators=(",", ":"),
+        )
+        # The stored JSON goes in as it is (no re-encoding of a large map).
+        return (head[:-1] + ',"map":' + map_json + "}").encode()
+
+    def batches(self, fleet: str | None = None) -> int:
+        """Site-observation parts stored (of ``fleet``, or all)."""
+        with self._lock:
+            q, args = "SELECT COUNT(*) FROM site_batches", ()
+            if fleet is not None:
+                q, args = q + " WHERE fleet=?", (fleet,)
+            return int(self._db.execute(q, args).fetchone()[0])
+
+    # -- writing ---------------------------------------------------------------------------
+
+    def _load(self, fleet: str) -> tuple[int, TrackMap]:
+        """The fleet's current map and version (inside the caller's transaction)."""
+        r = self._db.execute(
+            "SELECT version, map_json FROM fleet_maps WHERE fleet=?", (fleet,)
+        ).fetchone()
+        if r is None:
+            return 0, TrackMap()
+        version = int(r[0])
+        cached = self._cache.get(fleet)
+        if cached is not None and cached[0] == version:
+            return cached
+        return version, map_from_dict(json.loads(r[1]), f"{self.path}: fleet map {fleet}")
+
+    def _save(self, fleet: str, version: int, tm: TrackMap) -> int:
+        now = time.time_ns()
+        self._db.execute(
+            "INSERT INTO fleet_maps(fleet, version, updated_ns, map_json) VALUES(?, ?, ?, ?) "
+            "ON CONFLICT(fleet) DO UPDATE SET version=excluded.version, "
+            "updated_ns=excluded.updated_ns, map_json=excluded.map_json",
+            (fleet, version + 1, now, json.dumps(tm.to_dict(), separators=(",", ":"))),
+        )
+        return version + 1
+
+    def add(self, batches: Sequence[SiteBatch], payloads: Sequence[bytes]) -> list[bool]:
+        """Store and fold site-observation parts in one commit; per part True (new, folded)
+        or False (stored already). A map that cannot be read raises (nothing committed, so
+        nothing is acked and the car sends again)."""
+        fresh: list[bool] = []
+        maps: dict[str, tuple[int, TrackMap]] = {}
+        now = time.time_ns()
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                for b, payload in zip(batches, payloads, strict=True):
+                    cur = self._db.execute(
+                        "INSERT OR IGNORE INTO site_batches(id, fleet, vehicle, run, part, parts, "
+                        "time_ns, received_ns, observations, payload) "
+                        "VALUES(?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                        (b.id, b.fleet, b.vehicle, b.run, b.part, b.parts, b.time_ns, now,
+                         len(b.observations), payload),
+                    )  # fmt: skip
+                    fresh.append(bool(cur.rowcount))
+                    if not cur.rowcount:
+                        continue
+                    if b.fleet not in maps:
+                        maps[b.fleet] = self._load(b.fleet)
+                    tm = maps[b.fleet][1]
+                    tm.observe(list(b.observations), b.span_m, list(b.alarms), b.time_ns / 1e9)
+                for fleet, (version, tm) in maps.items():
+                    maps[fleet] = (self._save(fleet, version, tm), tm)
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                self._cache.clear()  # the maps were changed in memory: read them again
+                raise
+            self._cache.update(maps)
+        return fresh
+
+    def _has_labels(self) -> bool:
+        r = self._db.execute(
+            "SELECT 1 FROM sqlite_master WHERE type='table' AND name='site_labels'"
+        ).fetchone()
+        return r is not None
+
+    def fold_labels(self) -> list[str]:
+        """Fold the dashboard labels not folded yet into their fleets' maps (module doc);
+        returns the fleets whose map changed."""
+        with self._lock:
+            if not self._has_labels():
+                return []
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                done = dict(self._db.execute("SELECT fleet, label_n FROM fleet_map_labels"))
+                # Row "" holds the highest n scanned of any fleet: only newer rows are read.
+                rows = self._db.execute(
+                    "SELECT n, fleet, odometer_m, status FROM site_labels WHERE n > ? ORDER BY n",
+                    (done.get("", 0),),
+                ).fetchall()
+                maps: dict[str, tuple[int, TrackMap]] = {}
+                last: dict[str, int] = {}
+                for n, fleet, odo, status in rows:
+                    if n <= done.get(fleet, 0) or not fleet:
+                        continue
+                    last[fleet] = last[""] = int(n)
+                    if status not in (*KNOWN_STATUSES, REPAIRED):
+                        continue  # inspected, confirmed_defect: nothing to change
+                    if fleet not in maps:
+                        maps[fleet] = self._load(fleet)
+                    tm = maps[fleet][1]
+                    if status == REPAIRED:
+                        tm.mark_repaired(float(odo), "")
+                    else:
+                        tm.mark_known(float(odo), "")
+                for fleet, (version, tm) in maps.items():
+                    maps[fleet] = (self._save(fleet, version, tm), tm)
+                self._db.executemany(
+                    "INSERT INTO fleet_map_labels(fleet, label_n) VALUES(?, ?) "
+                    "ON CONFLICT(fleet) DO UPDATE SET label_n=excluded.label_n",
+                    list(last.items()),
+                )
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                self._cache.clear()
+                raise
+            self._cache.update(maps)
+        return sorted(maps)
