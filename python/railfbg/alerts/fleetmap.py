@@ -250,6 +250,7 @@ class FleetMaps:
                     (done.get("", 0),),
                 ).fetchall()
                 maps: dict[str, tuple[int, TrackMap]] = {}
+                changed: set[str] = set()
                 last: dict[str, int] = {}
                 for n, fleet, odo, status in rows:
                     if n <= done.get(fleet, 0) or not fleet:
@@ -261,10 +262,13 @@ class FleetMaps:
                         maps[fleet] = self._load(fleet)
                     tm = maps[fleet][1]
                     if status == REPAIRED:
-                        tm.mark_repaired(float(odo), "")
+                        if tm.mark_repaired(float(odo), "") is not None:
+                            changed.add(fleet)
                     else:
                         tm.mark_known(float(odo), "")
-                for fleet, (version, tm) in maps.items():
+                        changed.add(fleet)
+                for fleet in changed:
+                    version, tm = maps[fleet]
                     maps[fleet] = (self._save(fleet, version, tm), tm)
                 self._db.executemany(
                     "INSERT INTO fleet_map_labels(fleet, label_n) VALUES(?, ?) "
@@ -276,5 +280,5 @@ class FleetMaps:
                 self._db.execute("ROLLBACK")
                 self._cache.clear()
                 raise
-            self._cache.update(maps)
-        return sorted(maps)
+            self._cache.update({f: maps[f] for f in changed})
+        return sorted(changed)
