@@ -8,6 +8,7 @@ process with their SQLite files, the edge over real captures (test_edge_trackmap
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import sqlite3
 import time
@@ -17,16 +18,14 @@ from typing import Any
 import numpy as np
 import pytest
 import zenoh
-from alerts_helpers.harness import free_port, wait_until
-from test_edge_trackmap import BREAK, DET, JOINT_SMALL, burst_capture
 
+from alerts_helpers.harness import free_port, wait_until
 from railfbg.alerts.bounds import MAX_PAYLOAD_BYTES
 from railfbg.alerts.collector import Collector, CollectorConfig
 from railfbg.alerts.fleetmap import FleetMaps, map_from_dict
 from railfbg.alerts.link import LinkConfig
 from railfbg.alerts.observations import (
     MAX_OBSERVATIONS,
-    SiteBatch,
     batches_of_run,
     parse_site_batch,
     sites_key,
@@ -39,6 +38,7 @@ from railfbg.detect.trackmap import Observation, Site, TrackMap
 from railfbg.edge.config import AlertsSection, EdgeConfig, InterrogatorSection, TrackMapSection
 from railfbg.edge.mapsync import FleetMap, FleetMapClient, merge
 from railfbg.edge.runtime import JsonLog, RunReport, Runtime
+from test_edge_trackmap import BREAK, DET, JOINT_SMALL, burst_capture
 
 SECRET = bytes(range(32))
 OTHER = bytes(range(1, 33))
@@ -98,7 +98,9 @@ def test_a_run_is_split_into_bounded_parts_that_round_trip() -> None:
     # The spans tile the run's span at midpoints; the alarm goes with the part that holds it.
     spans = [p.span_m for p in parts]
     assert spans[0] == (-5.0, 249.5) and spans[-1] == (999.5, 1205.0)
-    assert all(a is not None and b is not None and a[1] == b[0] for a, b in zip(spans, spans[1:]))
+    assert all(
+        a is not None and b is not None and a[1] == b[0] for a, b in itertools.pairwise(spans)
+    )
     assert [len(p.alarms) for p in parts] == [0, 0, 1, 0, 0]
     for p in parts:
         payload = p.to_json()
@@ -197,7 +199,8 @@ def test_observations_reach_the_fleet_map_across_a_restart_of_the_car(tmp_path: 
         with zenoh.open(LinkConfig(connect=[f"tcp/127.0.0.1:{port}"]).to_zenoh()) as s:
             acks: list[list[str]] = []
             s.declare_subscriber(
-                "railfbg/ack/f/car-1", lambda m: acks.append(json.loads(m.payload.to_bytes())["ids"])
+                "railfbg/ack/f/car-1",
+                lambda m: acks.append(json.loads(m.payload.to_bytes())["ids"]),
             )
             p = s.declare_publisher(parts[0].key)
             wait_until(lambda: bool(p.matching_status.matching), 10, "the collector")
@@ -220,13 +223,16 @@ def test_hostile_observation_payloads_are_refused_counted_and_do_not_stop_it(
     key = sites_key("f", "car-1")
     good = batches_of_run("f", "car-1", [_obs(5.0)], (0.0, 9.0), [], 10**18)[0]
     good_payload = good.to_json()
-    sent = [
-        ("bad_signature", key, good_payload, None),  # unsigned
-        ("bad_signature", key, good_payload, sign(OTHER, key, good_payload)),
-        ("unknown_vehicle", sites_key("f", "car-9"), good_payload, None),
-        ("key_mismatch", sites_key("f", "car-2"), good_payload, None),  # car-2 signs car-1's
-        ("oversized", key, b"x" * (MAX_PAYLOAD_BYTES + 1), None),
-    ] + [(reason, key, _hostile(change), None) for reason, change in HOSTILE[:6]]
+    sent = (
+        [
+            ("bad_signature", key, good_payload, None),  # unsigned
+            ("bad_signature", key, good_payload, sign(OTHER, key, good_payload)),
+            ("unknown_vehicle", sites_key("f", "car-9"), good_payload, None),
+            ("key_mismatch", sites_key("f", "car-2"), good_payload, None),  # car-2 signs car-1's
+            ("oversized", key, b"x" * (MAX_PAYLOAD_BYTES + 1), None),
+        ]
+        + [(reason, key, _hostile(change), None) for reason, change in HOSTILE[:6]]
+    )
     try:
         with zenoh.open(LinkConfig(connect=[f"tcp/127.0.0.1:{port}"]).to_zenoh()) as s:
             for reason, k, payload, att in sent:
@@ -346,9 +352,10 @@ def _edge(tmp: Path, cap: Path, port: int) -> EdgeConfig:
         vehicle="car-1",
         interrogator=InterrogatorSection(source=str(cap), calibration=tmp / "cal.json", pace="max"),
         alerts=AlertsSection(
-            outbox=tmp / "outbox.sqlite", link=LinkConfig(connect=[f"tcp/127.0.0.1:{port}"]),
+            outbox=tmp / "outbox.sqlite",
+            link=LinkConfig(connect=[f"tcp/127.0.0.1:{port}"]),
             secret_file=secret,
-        ),  # fmt: skip
+        ),
         fixed_speed_mps=10.0,
         track_map=TrackMapSection(tmp / "line.json", fetch=True),
     )

@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_edge import FS_IN, _AlwaysBreak, _blocks, _BySize
 
 from railfbg.detect.config import FeatureConfig
 from railfbg.detect.detector import Detector
@@ -34,6 +33,7 @@ from railfbg.edge.pipeline import FixedSpeed, Pipeline
 from railfbg.edge.runtime import JsonLog, RunReport, Runtime
 from railfbg.ingest.capture import write_capture
 from railfbg.sim.interrogator import InterrogatorModel
+from test_edge import FS_IN, _AlwaysBreak, _blocks, _BySize
 
 JOINT_SMALL = 0.6  # m/s^2 for 1 ms: a candidate the classifier calls nothing
 JOINT_BIG = 1.0  # the same joint hit a little harder: a crack, like its signature
@@ -121,7 +121,7 @@ def test_track_map_table_resolves_and_defaults(tmp_path: Path) -> None:
         ('[track_map]\npath = "m.json"\ncolour = 1\n', "track_map.colour"),
         ('[track_map]\npath = "m.json"\nfetch = "yes"\n', "track_map.fetch"),
         ('[track_map]\npath = "m.json"\nfetch = true\n', "track_map.fetch: needs"),
-        ('[track_map]\npath = 3\n', "track_map.path"),
+        ("[track_map]\npath = 3\n", "track_map.path"),
     ],
 )
 def test_track_map_errors_name_the_field(tmp_path: Path, table: str, message: str) -> None:

@@ -47,6 +47,7 @@ def version_key(fleet: str) -> str:
     """Where the collector puts a small notice when ``fleet``'s map changes."""
     return f"{TRACKMAP_PREFIX}/{fleet}/version"
 
+
 MAX_REPAIRS = 1000
 """Repairs a reply lists (the latest)."""
 KNOWN_STATUSES = ("false_alarm", "known_feature")
@@ -164,7 +165,8 @@ class FleetMaps:
     def batches(self, fleet: str | None = None) -> int:
         """Site-observation parts stored (of ``fleet``, or all)."""
         with self._lock:
-            q, args = "SELECT COUNT(*) FROM site_batches", ()
+            q = "SELECT COUNT(*) FROM site_batches"
+            args: tuple[str, ...] = ()
             if fleet is not None:
                 q, args = q + " WHERE fleet=?", (fleet,)
             return int(self._db.execute(q, args).fetchone()[0])

@@ -27,6 +27,7 @@ tags), whatever the bytes.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import uuid
@@ -165,7 +166,7 @@ def batches_of_run(
     chunks = [obs[i : i + max_observations] for i in range(0, len(obs), max_observations)] or [[]]
     lo, hi = (None, None) if span_m is None else (min(span_m), max(span_m))
     cuts: list[float] = []  # chainage between part k and k+1
-    for a, b in zip(chunks, chunks[1:], strict=False):
+    for a, b in itertools.pairwise(chunks):
         cuts.append((a[-1].position_m + b[0].position_m) / 2)
     run = uuid.uuid4().hex[:16]
     out = []

@@ -220,7 +220,9 @@ class Outbox:
         held = {r.id for r in self.add_rows(rows, sent_ns, due_ns)}
         return [a for a in alerts if a.id in held]
 
-    def add_rows(self, rows: Sequence[Row], sent_ns: int | None = None, due_ns: int = 0) -> list[Row]:
+    def add_rows(
+        self, rows: Sequence[Row], sent_ns: int | None = None, due_ns: int = 0
+    ) -> list[Row]:
         """:meth:`add` for rows already encoded (site observations: kind ``sites``); the
         caller has validated them. Returns those now held."""
         now = time.time_ns()

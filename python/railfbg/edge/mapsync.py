@@ -58,7 +58,9 @@ def parse_reply(payload: bytes, fleet: str) -> FleetMap:
         raise TrackMapError("fleet map reply: map_version and updated_ns must be integers")
     repaired = []
     for r in d.get("repaired", []):
-        if not (isinstance(r, list) and len(r) == 2 and all(isinstance(v, (int, float)) for v in r)):
+        if not (
+            isinstance(r, list) and len(r) == 2 and all(isinstance(v, (int, float)) for v in r)
+        ):
             raise TrackMapError("fleet map reply: repaired must be [odometer_m, labelled_ns]")
         repaired.append((float(r[0]), int(r[1])))
     return FleetMap(fleet, version, updated, map_from_dict(d.get("map"), "fleet map reply"),
@@ -183,7 +185,7 @@ class FleetMapClient:
             latest = self.latest
             if isinstance(v, int) and latest is not None and v <= latest.version:
                 return
-        except Exception:  # noqa: S110 - a bad notice still means "look again"
+        except Exception:
             pass
         self.notices += 1
         self._wake.set()

@@ -348,7 +348,8 @@ class Pipeline:
             alarms += a
             ends += [] if span is None else list(span)
         span = (min(ends), max(ends)) if ends else None
-        self.track_map.observe(obs, span, alarms, now=self._t0_ns / 1e9 + self._n / self.fs)
+        t0 = 0.0 if self._t0_ns is None else self._t0_ns / 1e9
+        self.track_map.observe(obs, span, alarms, now=t0 + self._n / self.fs)
         self.runs.append((obs, span, alarms))
         self._memory = {}
 
