@@ -10,7 +10,9 @@ or nothing is known beforehand, and the map is what is under test.
 from __future__ import annotations
 
 import io
+import itertools
 import json
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -150,7 +152,7 @@ def test_a_joint_learned_on_run_1_raises_nothing_on_run_2_and_a_break_is_reporte
     assert [round(s.chainage_m) for s in tm.defects()] == [7]
     assert rep.track_map == {
         "sites": len(tm), "defects": 1, "runs": 1, "known": 0, "changes": 0,
-        "site_parts_queued": 0, "fleet_version": 0,
+        "site_parts_queued": 0, "checkpoints": 0, "fleet_version": 0,
     }  # fmt: skip
 
     # Run 2, harder at the joint (a crack to the classifier) and the break again.
@@ -253,3 +255,72 @@ def test_config_with_alerts_and_map(tmp_path: Path) -> None:
     )  # fmt: skip
     rep = check(cfg)
     assert any("none yet" in n for n in rep.notes)
+
+
+def test_a_long_run_is_checkpointed_without_changing_what_it_detects(tmp_path: Path) -> None:
+    cap = burst_capture(
+        tmp_path / "r.rfbg", 1.3, [(2, 0.3, JOINT_SMALL), (2, 0.7, BREAK), (5, 1.0, JOINT_SMALL)]
+    )
+    whole = _run(tmp_path, cap, TrackMapSection(tmp_path / "a.json", fetch=False))
+    tc = TrackMapSection(tmp_path / "b.json", fetch=False, checkpoint_s=0.3)
+    parts = Runtime(_config(tmp_path, cap, tc), log=JsonLog(io.StringIO()), detector=DET).run()
+    assert _got(parts) == _got(whole) == [("left", "break", 7)]
+    assert parts.track_map["checkpoints"] == 4
+    a, b = TrackMap.load(tmp_path / "a.json"), TrackMap.load(tmp_path / "b.json")
+    assert a.to_dict()["sites"] == b.to_dict()["sites"] and a.runs == b.runs == 1
+
+
+def test_checkpoints_split_the_record_without_loss_or_repeat() -> None:
+    rng = np.random.default_rng(3)
+    left, right = rng.normal(0, 0.01, 9000), rng.normal(0, 0.01, 9000)
+    for k, amp in ((1500, 0.3), (3500, 5.0), (6000, 0.3)):
+        left[k] += amp
+    right[4500] += 0.3
+
+    def run(every: int | None) -> tuple[Pipeline, TrackMap]:
+        tm = TrackMap()
+        p = Pipeline(DET, fleet="f", vehicle="v", columns={"left": 2, "right": 5},
+                     odometry=FixedSpeed(10.0), track_map=tm)  # fmt: skip
+        for i, blk in enumerate(_blocks(left, right)):
+            p.process(blk)
+            if every and i % every == every - 1:
+                assert p.checkpoint()
+        p.flush()
+        return p, tm
+
+    one, tm1 = run(None)
+    split, tm2 = run(40)  # every 0.8 s
+    assert len(one.runs) == 1 and len(split.runs) == 12
+    whole = sorted(round(o.position_m, 6) for o in one.runs[0][0])
+    pieces = sorted(round(o.position_m, 6) for r in split.runs for o in r[0])
+    assert pieces == whole and len(whole) == 4
+    assert [a for r in split.runs for a in r[2]] == one.runs[0][2]  # the break, once
+    spans = [r[1] for r in split.runs]
+    assert spans[0] is not None and spans[0][0] == one.runs[0][1][0]  # type: ignore[index]
+    assert spans[-1] is not None and spans[-1][1] == one.runs[0][1][1]  # type: ignore[index]
+    assert all(
+        x is not None and y is not None and x[1] == y[0] for x, y in itertools.pairwise(spans)
+    )
+    assert tm1.to_dict() == tm2.to_dict()  # the map learns at the run's end either way
+
+
+def test_a_stop_by_signal_writes_the_map(tmp_path: Path) -> None:
+    cal = burst_capture(tmp_path / "r.rfbg", 0.1, []).parent / "cal.json"
+    toml = tmp_path / "edge.toml"
+    toml.write_text(
+        f'fleet = "f"\nvehicle = "c"\n[interrogator]\nsource = "udp://127.0.0.1:0"\n'
+        f'calibration = "{cal}"\n[speed]\nfixed_mps = 10.0\n[track_map]\npath = "line.json"\n'
+    )
+    p = subprocess.Popen(
+        [sys.executable, "-m", "railfbg.cli", "run", str(toml)], stderr=subprocess.PIPE, text=True
+    )
+    try:
+        first = p.stderr.readline() if p.stderr else ""
+        assert '"started"' in first, first
+        p.send_signal(signal.SIGTERM)
+        p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0
+    assert TrackMap.load(tmp_path / "line.json").runs == 0  # written, though nothing ran

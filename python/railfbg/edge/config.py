@@ -38,6 +38,7 @@ Example (every table but ``[interrogator]`` and ``[alerts]`` is optional)::
     left_rail = "left"                     # the rail each axle-box side runs over
     right_rail = "right"
     fetch = true                           # get the fleet's map from the wayside (default: with a link)
+    checkpoint_s = 600.0                   # save and send what was learned this often while running
 
     [health]
     interval_s = 1.0
@@ -125,6 +126,9 @@ class TrackMapSection:
     left_rail: str = "left"
     right_rail: str = "right"
     fetch: bool = True
+    checkpoint_s: float = 600.0
+    """Stream seconds between checkpoints of a long run (the map saved, the observations so
+    far sent: a crash loses at most this much learning)."""
 
 
 @dataclass(frozen=True)
@@ -321,6 +325,10 @@ class EdgeConfig:
             if fetch and alerts is None:
                 raise fail("track_map.fetch", "needs [alerts] (the link to the wayside)")
             rt["fetch"] = fetch
+            cp = rt.get("checkpoint_s", 600.0)
+            if isinstance(cp, bool) or not isinstance(cp, (int, float)) or not 1 <= cp <= 86400:
+                raise fail("track_map.checkpoint_s", f"{cp!r} must be 1..86400 s")
+            rt["checkpoint_s"] = float(cp)
             track_map = TrackMapSection(**rt)
 
         health = data.get("health", {})

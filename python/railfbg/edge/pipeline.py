@@ -252,6 +252,9 @@ class Pipeline:
         self.runs: list[RunRecord] = []
         """Runs ended (each :meth:`flush`) whose record the caller has not taken yet."""
         self._memory: dict[str, RunMemory] = {}
+        # Observations and alarms per side a checkpoint took, and the odometer (m) it reached.
+        self._taken: dict[str, tuple[int, int]] = {}
+        self._taken_to: float | None = None
         self._reset_streams()
 
     def _reset_streams(self) -> None:
@@ -260,11 +263,11 @@ class Pipeline:
         }
         self._memory = {}
         if self.track_map is not None:
-            for s, b in self._streams.items():
-                m = RunMemory(self.track_map, self.detector.features, self.rails[s],
+            for side, b in self._streams.items():
+                m = RunMemory(self.track_map, self.detector.features, self.rails[side],
                               b.odometry.position)  # fmt: skip
                 b.observer = m.seen
-                self._memory[s] = m
+                self._memory[side] = m
         # Early alerts sent, by (side, candidate), until their conclusion.
         self._early_sent: dict[tuple[str, int], Alert] = {}
         self._t0_ns: int | None = None  # Unix ns of the streams' first sample
@@ -334,24 +337,54 @@ class Pipeline:
         self._end_run()
         return out
 
-    def _end_run(self) -> None:
-        """The run's memories are done: the map learns both rails' record as one run."""
-        if self.track_map is None or not self._memory:
-            return
+    def _record(self) -> tuple[RunRecord, RunRecord]:
+        """Both rails' record of the run so far (the memories' :meth:`RunMemory.finish`
+        without learning): all of it, and the part not yet taken by a :meth:`checkpoint`."""
         obs: list[Observation] = []
         alarms: list[tuple[float, str, str]] = []
+        new_obs: list[Observation] = []
+        new_alarms: list[tuple[float, str, str]] = []
         ends: list[float] = []
-        for m in self._memory.values():
+        for side, m in self._memory.items():
             m.finish(learn=False)
             o, span, a = m.record
+            n_obs, n_alarms = self._taken.get(side, (0, 0))
             obs += o
             alarms += a
+            new_obs += o[n_obs:]
+            new_alarms += a[n_alarms:]
+            self._taken[side] = (len(o), len(a))
             ends += [] if span is None else list(span)
         span = (min(ends), max(ends)) if ends else None
+        part = span
+        if span is not None and self._taken_to is not None:
+            # What the checkpoints sent covered the run up to there (odometer increasing).
+            part = (min(self._taken_to, span[1]), span[1])
+        if span is not None:
+            self._taken_to = span[1]
+        return (obs, span, alarms), (new_obs, part, new_alarms)
+
+    def _end_run(self) -> None:
+        """The run's memories are done: the map learns both rails' record as one run;
+        :attr:`runs` gets what no checkpoint took yet."""
+        if self.track_map is None or not self._memory:
+            return
+        (obs, span, alarms), rest = self._record()
         t0 = 0.0 if self._t0_ns is None else self._t0_ns / 1e9
         self.track_map.observe(obs, span, alarms, now=t0 + self._n / self.fs)
-        self.runs.append((obs, span, alarms))
+        self.runs.append(rest)
         self._memory = {}
+        self._taken, self._taken_to = {}, None
+
+    def checkpoint(self) -> bool:
+        """Take the run's observations so far into :attr:`runs` (to send them before the
+        run ends), if no event waits for its pair (else False: try at a later block). The
+        map itself learns at the run's end, as ever; detection is unchanged (every event is
+        judged on the alignment its own candidate brought)."""
+        if self.track_map is None or not self._memory or self._held:
+            return False
+        self.runs.append(self._record()[1])
+        return True
 
     def map_counts(self) -> dict[str, int]:
         """The track map's size for health: sites, defect sites and runs (empty: no map)."""

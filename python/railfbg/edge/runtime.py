@@ -148,6 +148,8 @@ class Runtime:
         self.map_version = 0  # the fleet map version merged into ours (0: none)
         self.mapsync: Any = None
         self.sites_queued = 0
+        self.checkpoints = 0
+        self._checkpoint_ns: int | None = None
         self.pipeline = Pipeline(
             detector,
             fleet=config.fleet,
@@ -182,6 +184,7 @@ class Runtime:
             "known": sum(v.known for v in st),
             "changes": sum(v.changes for v in st),
             "site_parts_queued": self.sites_queued,
+            "checkpoints": self.checkpoints,
             "fleet_version": self.map_version,
         }
 
@@ -267,15 +270,21 @@ class Runtime:
         self.map_version = fm.version
         self.log("trackmap_merged", version=fm.version, sites=len(tm), defects=len(tm.defects()))
 
-    def _end_run(self) -> None:
-        """The run is over (the pipeline flushed): write the map, queue the observations."""
-        tc, tm = self.config.track_map, self.track_map
-        if tc is None or tm is None:
+    def _checkpoint(self, block: FeatureBlock) -> None:
+        """Every ``checkpoint_s`` of stream time: the run's observations so far are sent
+        (the map learns them at the run's end)."""
+        tc = self.config.track_map
+        if tc is None:
             return
-        try:
-            tm.save(tc.path)
-        except OSError as exc:  # the map stays in memory; the next clean stop tries again
-            self.log("trackmap_save_error", path=str(tc.path), error=str(exc))
+        end_ns = block.t0_ns + round(block.n / self.pipeline.fs * 1e9)
+        if self._checkpoint_ns is None:
+            self._checkpoint_ns = block.t0_ns
+        if end_ns - self._checkpoint_ns >= tc.checkpoint_s * 1e9 and self.pipeline.checkpoint():
+            self._checkpoint_ns = end_ns
+            self.checkpoints += 1
+            self._send_runs()
+
+    def _send_runs(self) -> None:
         runs, self.pipeline.runs = self.pipeline.runs, []
         if self.publisher is None:
             return
@@ -287,6 +296,17 @@ class Runtime:
                 self.sites_queued += self.publisher.publish_sites(parts)
             except OSError as exc:
                 self.log("outbox_error", error=str(exc), lost=[b.id for b in parts])
+
+    def _end_run(self) -> None:
+        """The run is over (the pipeline flushed): write the map, queue the observations."""
+        tc, tm = self.config.track_map, self.track_map
+        if tc is None or tm is None:
+            return
+        try:
+            tm.save(tc.path)
+        except OSError as exc:  # the map stays in memory; the next clean stop tries again
+            self.log("trackmap_save_error", path=str(tc.path), error=str(exc))
+        self._send_runs()
 
     def run(
         self,
@@ -321,6 +341,7 @@ class Runtime:
                     self._merge_fleet_map()
                 found = self.pipeline.process(block)
                 self._emit(found, report)
+                self._checkpoint(block)
                 if on_block is not None:
                     on_block(block, found)
             self._emit(self.pipeline.flush(), report)
