@@ -190,6 +190,8 @@ def test_observations_reach_the_fleet_map_across_a_restart_of_the_car(tmp_path: 
         finally:
             pub.close()
         assert collector.stats.sites_stored == 1
+        collector.fold_now()  # else the folder's thread does it soon
+        assert collector.stats.sites_folded == 1
         tm = collector.fleet_maps.get("f")
         assert tm is not None and tm.runs == 1
         got = [(round(s.chainage_m, 1), s.rail, s.source, s.kind) for s in tm.sites]
@@ -208,6 +210,8 @@ def test_observations_reach_the_fleet_map_across_a_restart_of_the_car(tmp_path: 
             p.put(payload, attachment=sign(SECRET, parts[0].key, payload))
             wait_until(lambda: [parts[0].id] in acks, 10, "the ack of the duplicate")
         assert collector.stats.sites_duplicates == 1
+        collector.fold_now()
+        assert collector.stats.sites_folded == 1
         row = collector.fleet_maps.row("f")
         assert row is not None and row[0] == 1 and map_from_dict(json.loads(row[2])).runs == 1
     finally:
@@ -266,6 +270,7 @@ def test_the_car_fetches_a_signed_map_and_refuses_another_cars(tmp_path: Path) -
     fm = collector.fleet_maps
     part = batches_of_run("f", "car-2", [_obs(30.0)], (0.0, 60.0), [], 10**18)[0]
     fm.add([part], [part.to_json()])
+    collector.fold_now()
     pub = _publisher(tmp_path / "o.sqlite", port)
     try:
         client = FleetMapClient(pub, "f", "car-1", SECRET)
@@ -292,6 +297,7 @@ def test_a_label_reaches_the_car_by_a_version_notice(tmp_path: Path) -> None:
         "f", "car-1", [_obs(30.0, "break")], (0.0, 60.0), [(30.0, "break", "left")], 10**18
     )[0]
     collector.fleet_maps.add([part], [part.to_json()])
+    collector.fold_now()
     pub = _publisher(tmp_path / "o.sqlite", port)
     client = FleetMapClient(pub, "f", "car-1", SECRET)
     try:
@@ -385,6 +391,7 @@ def test_a_false_alarm_label_makes_the_site_known_on_the_next_run(tmp_path: Path
         assert rep.drained and rep.outbox_depth == 0
         assert [d.alert.kind for d in rep.detections] == ["break"]
         assert collector.stats.sites_stored == 2 and collector.stats.stored == 2
+        collector.fold_now()
         tm = collector.fleet_maps.get("f")
         assert tm is not None and tm.runs == 2
         assert [round(s.chainage_m) for s in tm.defects()] == [7]

@@ -120,7 +120,9 @@ class CollectorStats:
     worker_errors: int = 0
     nacked: int = 0
     sites_stored: int = 0
-    """Site-observation parts stored and folded into a fleet map."""
+    """Site-observation parts stored (and acked)."""
+    sites_folded: int = 0
+    """Parts folded into their fleet's map."""
     sites_duplicates: int = 0
     trackmap_queries: int = 0
     trackmap_notices: int = 0
@@ -164,8 +166,8 @@ class Collector:
         self.store = AlertStore(config.db_path)
         self.fleet_maps = FleetMaps(config.db_path)
         self._version_pubs: dict[str, zenoh.Publisher] = {}
-        self._next_labels = 0.0
-        self._notices: set[str] = set()  # fleets whose notice the worker is to put
+        self._notices: set[str] = set()  # fleets whose notice the folder is to put
+        self._fold_wake = threading.Event()
         self._queue: queue.Queue[_Item] = queue.Queue(maxsize=config.queue_max)
         self._queued_bytes = 0
         # Rejections decided on zenoh's threads (oversized), for the worker to count and store;
@@ -184,6 +186,8 @@ class Collector:
         ]
         self._thread = threading.Thread(target=self._run, name="railfbg-collector", daemon=True)
         self._thread.start()
+        self._folder = threading.Thread(target=self._fold_loop, name="railfbg-fold", daemon=True)
+        self._folder.start()
 
     # -- intake --------------------------------------------------------------------------------
 
@@ -356,7 +360,8 @@ class Collector:
             self.stats.sites_duplicates += len(new) - sum(new)
             for b, used in zip(sites, sites_signed, strict=True):
                 acks.setdefault((b.fleet, b.vehicle, used), []).append(b.id)
-            self._notify(sorted({b.fleet for b, f in zip(sites, new, strict=True) if f}))
+            if any(new):
+                self._fold_wake.set()  # folded on the folder's thread: alerts do not wait
         for (fleet, vehicle, used), ids in acks.items():
             self._ack(fleet, vehicle, ids, nacks.pop((fleet, vehicle), []), used)
         for (fleet, vehicle), refused in nacks.items():
@@ -493,29 +498,58 @@ class Collector:
 
     def fold_labels(self) -> list[str]:
         """Fold new dashboard labels into the fleet maps now and notify the cars; the fleets
-        changed. (The worker does this every ``labels_interval_s``.)"""
+        changed. (The folder's thread does this every ``labels_interval_s``.)"""
         changed = self.fleet_maps.fold_labels()
         self._notify(changed)
         return changed
 
-    def _labels_due(self) -> None:
-        with self._stats_lock:
-            pending, self._notices = sorted(self._notices), set()
-        if pending:
-            self._notify(pending)
-        now = time.monotonic()
-        if now < self._next_labels:
-            return
-        self._next_labels = now + self.config.labels_interval_s
-        try:
-            self.fold_labels()
-        except (sqlite3.Error, OSError, ValueError) as exc:
-            self.stats.store_errors += 1
-            self._error(f"fold labels {self.config.db_path}: {exc}")
+    def fold_now(self) -> list[str]:
+        """Fold every stored site-observation part not folded yet, and new labels, now, and
+        notify the cars; the fleets changed. (The folder's thread does this on its own.)"""
+        changed: set[str] = set()
+        while True:
+            n, fleets = self.fleet_maps.fold_pending()
+            self.stats.sites_folded += n
+            changed.update(fleets)
+            if n == 0:
+                break
+        changed.update(self.fleet_maps.fold_labels())
+        self._notify(sorted(changed))
+        return sorted(changed)
+
+    def _fold_loop(self) -> None:
+        """The folder's thread: site-observation parts and labels into the fleet maps, a few
+        parts per commit, then the version notices; never in the alerts' worker."""
+        next_labels = 0.0
+        while not self._stop.is_set():
+            self._fold_wake.wait(min(1.0, self.config.labels_interval_s))
+            self._fold_wake.clear()
+            with self._stats_lock:
+                changed, self._notices = set(self._notices), set()
+            try:
+                while not self._stop.is_set():
+                    n, fleets = self.fleet_maps.fold_pending()
+                    self.stats.sites_folded += n
+                    changed.update(fleets)
+                    if n == 0:
+                        break
+                now = time.monotonic()
+                if now >= next_labels:
+                    next_labels = now + self.config.labels_interval_s
+                    changed.update(self.fleet_maps.fold_labels())
+            except (sqlite3.Error, OSError, ValueError) as exc:  # a bad map row, a locked file
+                self.stats.store_errors += 1
+                self._error(f"fold {self.config.db_path}: {exc}")
+                self._stop.wait(1.0)
+            except Exception as exc:  # a bug of ours: say so, keep folding
+                self.stats.worker_errors += 1
+                self._error(f"folder: {type(exc).__name__}: {exc}")
+                self._stop.wait(1.0)
+            if changed:
+                self._notify(sorted(changed))
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            self._labels_due()
             try:
                 first = self._queue.get(timeout=0.1)
             except queue.Empty:
@@ -607,13 +641,13 @@ class Collector:
             params = dict(cast("Iterable[tuple[str, str]]", query.parameters))
             vehicle = params.get("vehicle", "")
             with contextlib.suppress(sqlite3.Error, OSError, ValueError):
-                # A query sees every mark made so far; the notices go from the worker (no
-                # declaring on zenoh's callback thread).
+                # A query sees every mark made so far; the notices go from the folder's thread
+                # (no declaring on zenoh's callback thread).
                 changed = self.fleet_maps.fold_labels()
                 if changed:
                     with self._stats_lock:
                         self._notices.update(changed)
-                    self._wake_worker()
+                    self._fold_wake.set()
             payload = self.fleet_maps.reply(fleet)
         except (ValueError, OSError, sqlite3.Error) as exc:
             self.stats.query_errors += 1
@@ -653,7 +687,9 @@ class Collector:
             for e in self._entities[:1]:  # the subscriber: nothing more comes in
                 e.undeclare()
         self._stop.set()
+        self._fold_wake.set()
         self._thread.join(timeout=max(0.1, deadline - time.monotonic()))
+        self._folder.join(timeout=max(0.1, deadline - time.monotonic()))
         while not self._thread.is_alive() and time.monotonic() < deadline:
             rest: list[_Item] = []
             while len(rest) < self.config.batch_max:
@@ -668,7 +704,8 @@ class Collector:
             self._session.close()  # type: ignore[no-untyped-call]
         if not self._thread.is_alive():
             self.store.close()
-            self.fleet_maps.close()
+        if not self._folder.is_alive():
+            self.fleet_maps.close()  # what is not folded yet is folded after the next start
 
     def __enter__(self) -> Collector:
         return self

@@ -4,9 +4,10 @@ One map per fleet (both rails, every car), in table ``fleet_maps`` of the collec
 (the contract in docs/alerts.md, "Track memory"): ``version`` goes up by one at every change,
 ``updated_ns`` is the UTC ns of the change, ``map_json`` is ``TrackMap.to_dict()`` as JSON. Each
 site-observation part a car sends (railfbg.alerts.observations) is stored once by id in
-``site_batches`` and folded into its fleet's map with ``TrackMap.observe`` (a part is one call:
-its observations, its share of the run's span, its alarms); a part seen before is not folded
-again. Dashboard marks (``site_labels``, railfbg.dashboard.labels) are folded by status, each
+``site_batches`` (the collector acks it then), and folded later, off the alerts' path, into its
+fleet's map with ``TrackMap.observe`` (a part is one call: its observations, its share of the
+run's span, its alarms); a part is folded once (its ``folded`` flag changes in the fold's
+commit), and one stored before a restart is folded after it. Dashboard marks (``site_labels``, railfbg.dashboard.labels) are folded by status, each
 label once (``fleet_map_labels`` keeps the highest ``site_labels.n`` folded per fleet):
 "false_alarm" and "known_feature" mark the site known, "repaired" clears a defect site.
 
@@ -70,8 +71,10 @@ CREATE TABLE IF NOT EXISTS site_batches (
     time_ns INTEGER NOT NULL,
     received_ns INTEGER NOT NULL,
     observations INTEGER NOT NULL,
-    payload BLOB NOT NULL
+    payload BLOB NOT NULL,
+    folded INTEGER NOT NULL DEFAULT 0  -- 0 waiting, 1 folded, 2 unreadable (never folded)
 );
+CREATE INDEX IF NOT EXISTS site_batches_folded ON site_batches (folded);
 CREATE TABLE IF NOT EXISTS fleet_map_labels (fleet TEXT PRIMARY KEY, label_n INTEGER NOT NULL);
 """
 
@@ -197,11 +200,9 @@ class FleetMaps:
         return version + 1
 
     def add(self, batches: Sequence[SiteBatch], payloads: Sequence[bytes]) -> list[bool]:
-        """Store and fold site-observation parts in one commit; per part True (new, folded)
-        or False (stored already). A map that cannot be read raises (nothing committed, so
-        nothing is acked and the car sends again)."""
+        """Store site-observation parts in one commit (the collector acks them after it);
+        per part True (new) or False (stored already). :meth:`fold_pending` folds them."""
         fresh: list[bool] = []
-        maps: dict[str, tuple[int, TrackMap]] = {}
         now = time.time_ns()
         with self._lock:
             self._db.execute("BEGIN IMMEDIATE")
@@ -215,12 +216,47 @@ class FleetMaps:
                          len(b.observations), payload),
                     )  # fmt: skip
                     fresh.append(bool(cur.rowcount))
-                    if not cur.rowcount:
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+        return fresh
+
+    def pending(self) -> int:
+        """Parts stored and not folded yet."""
+        with self._lock:
+            (n,) = self._db.execute("SELECT COUNT(*) FROM site_batches WHERE folded=0").fetchone()
+        return int(n)
+
+    def fold_pending(self, max_parts: int = 8) -> tuple[int, list[str]]:
+        """Fold up to ``max_parts`` of the oldest parts not folded yet into their fleets'
+        maps, in one commit (each map is written once); returns (parts folded, fleets
+        changed). A part is folded once: its flag changes in the same commit. A map that
+        cannot be read raises (nothing committed: tried again later)."""
+        # The import is here so that the store does not need the parser at import time.
+        from railfbg.alerts.observations import parse_site_batch
+        from railfbg.alerts.schema import AlertError
+
+        maps: dict[str, tuple[int, TrackMap]] = {}
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                rows = self._db.execute(
+                    "SELECT rowid, fleet, payload FROM site_batches WHERE folded=0 "
+                    "ORDER BY rowid LIMIT ?",
+                    (max_parts,),
+                ).fetchall()
+                for rowid, fleet, payload in rows:
+                    try:
+                        b = parse_site_batch(bytes(payload))  # checked when it came in
+                    except AlertError:
+                        self._db.execute("UPDATE site_batches SET folded=2 WHERE rowid=?", (rowid,))
                         continue
-                    if b.fleet not in maps:
-                        maps[b.fleet] = self._load(b.fleet)
-                    tm = maps[b.fleet][1]
+                    if fleet not in maps:
+                        maps[fleet] = self._load(fleet)
+                    tm = maps[fleet][1]
                     tm.observe(list(b.observations), b.span_m, list(b.alarms), b.time_ns / 1e9)
+                    self._db.execute("UPDATE site_batches SET folded=1 WHERE rowid=?", (rowid,))
                 for fleet, (version, tm) in maps.items():
                     maps[fleet] = (self._save(fleet, version, tm), tm)
                 self._db.execute("COMMIT")
@@ -229,7 +265,7 @@ class FleetMaps:
                 self._cache.clear()  # the maps were changed in memory: read them again
                 raise
             self._cache.update(maps)
-        return fresh
+        return len(rows), sorted(maps)
 
     def _has_labels(self) -> bool:
         r = self._db.execute(

@@ -217,8 +217,8 @@ class Outbox:
         for a in alerts:
             validate_for_outbox(a)
         rows = [Row(a.id, a.kind, a.key, a.to_json()) for a in alerts]
-        held = {r.id for r in self.add_rows(rows, sent_ns, due_ns)}
-        return [a for a in alerts if a.id in held]
+        held = {id(r) for r in self.add_rows(rows, sent_ns, due_ns)}
+        return [a for a, r in zip(alerts, rows, strict=True) if id(r) in held]
 
     def add_rows(
         self, rows: Sequence[Row], sent_ns: int | None = None, due_ns: int = 0

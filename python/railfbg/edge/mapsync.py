@@ -4,8 +4,8 @@ The collector serves the fleet's map on ``railfbg/trackmap/<fleet>`` (railfbg.al
 and puts a notice on ``railfbg/trackmap/<fleet>/version`` when it changes. :class:`FleetMapClient`
 queries it over the publisher's zenoh session (``?vehicle=<id>``: the collector signs the reply
 with this vehicle's secret, which the car checks when it has one; an unsigned or wrongly signed
-reply is refused and counted), and on a notice fetches again on its own thread, so the detector
-loop never waits on the link. The runtime merges what was fetched between blocks
+reply is refused and counted), and on a notice fetches again on its own thread (and every
+``retry_s`` while it has none yet), so the detector loop never waits on the link after start. The runtime merges what was fetched between blocks
 (:func:`merge`).
 
 Merging (:func:`merge`): the wayside's sites win where both maps have a site (its sites hold
@@ -22,6 +22,7 @@ import copy
 import json
 import math
 import threading
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -116,8 +117,11 @@ class FleetMapClient:
         vehicle: str,
         secret: bytes | None,
         timeout_s: float = 5.0,
+        retry_s: float = 30.0,
     ) -> None:
         self.link = link
+        self.retry_s = float(retry_s)
+        """Seconds between fetches while no map was fetched yet."""
         self.fleet = fleet
         self.vehicle = vehicle
         self.secret = secret
@@ -191,12 +195,17 @@ class FleetMapClient:
         self._wake.set()
 
     def _run(self) -> None:
+        last = time.monotonic()
         while not self._stop.is_set():
             self._wake.wait(1.0)
             if self._stop.is_set():
                 return
-            if self._wake.is_set():
+            # No map yet (the wayside was out of reach at start): ask again now and then, as
+            # a notice comes only when the map changes.
+            retry = self.latest is None and time.monotonic() - last >= self.retry_s
+            if self._wake.is_set() or retry:
                 self._wake.clear()
+                last = time.monotonic()
                 self.fetch()
 
     def close(self) -> None:
