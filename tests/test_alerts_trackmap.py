@@ -405,3 +405,32 @@ def test_a_false_alarm_label_makes_the_site_known_on_the_next_run(tmp_path: Path
         assert local.defects() == [] and local.near(7.17, "left") is not None
     finally:
         collector.close()
+
+
+def test_folds_survive_a_restart_and_build_on_another_writers_version(tmp_path: Path) -> None:
+    db = tmp_path / "wayside.sqlite"
+    fm = FleetMaps(db)
+    one, two = (
+        batches_of_run("f", "car-1", [_obs(x)], (x - 5, x + 5), [], 10**18)[0] for x in (10.0, 90.0)
+    )
+    assert fm.add([one], [one.to_json()]) == [True]
+    fm.close()  # stored and acked, not folded: the collector stopped
+    fm = FleetMaps(db)
+    assert fm.pending() == 1 and fm.fold_pending() == (1, ["f"]) and fm.pending() == 0
+    assert fm.row("f") is not None and fm.row("f")[0] == 1  # type: ignore[index]
+    # Another tool (railfbg trackmap import) writes the row by the contract: version + 1.
+    assets = TrackMap([Site(50.0, "", "frog", "asset")])
+    con = sqlite3.connect(db)
+    con.execute(
+        "UPDATE fleet_maps SET version = version + 1, updated_ns = ?, map_json = ? WHERE fleet='f'",
+        (time.time_ns(), json.dumps(assets.to_dict())),
+    )
+    con.commit()
+    con.close()
+    fm.add([two], [two.to_json()])
+    assert fm.fold_pending() == (1, ["f"])
+    row = fm.row("f")
+    assert row is not None and row[0] == 3
+    got = [(round(s.chainage_m), s.source) for s in map_from_dict(json.loads(row[2])).sites]
+    assert got == [(50, "asset"), (90, "learned")]  # built on the other writer's map
+    fm.close()
