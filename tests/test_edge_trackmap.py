@@ -324,3 +324,15 @@ def test_a_stop_by_signal_writes_the_map(tmp_path: Path) -> None:
             p.kill()
     assert p.returncode == 0
     assert TrackMap.load(tmp_path / "line.json").runs == 0  # written, though nothing ran
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="railfbg.detect.align moves a run whose only candidate is 4 m from a landmark onto "
+    "it (the vote has one candidate, +-5 m of offsets): the break is reported at the joint",
+)
+def test_a_lone_break_near_a_learned_joint_keeps_its_position(tmp_path: Path) -> None:
+    tc = TrackMapSection(tmp_path / "m.json", fetch=False)
+    _run(tmp_path, burst_capture(tmp_path / "r1.rfbg", 1.0, [(2, 0.3, JOINT_SMALL)]), tc)
+    rep = _run(tmp_path, burst_capture(tmp_path / "r2.rfbg", 1.0, [(2, 0.7, BREAK)]), tc)
+    assert _got(rep) == [("left", "break", 7)]
