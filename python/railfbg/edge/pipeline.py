@@ -17,6 +17,15 @@ impact look like a break is sent at once as an alert of stage "early" (unless th
 a like impact at the same moment: a feature across both rails), and when the candidate closes
 exactly one concluding alert follows with ``revises`` = the early alert's id: stage "final" (the
 break confirmed, or a crack) or "withdrawn" (no defect, or set aside by the two-rail pairing).
+
+Track memory (``track_map=``): both sides' back ends report their candidates to one
+:class:`~railfbg.detect.memory.RunMemory` each over the same :class:`TrackMap` (each side on its
+rail, ``rails``), which aligns the odometry and marks events ``known``/``change``. A known event
+raises no alert (it withdraws an early one); an early look at a trusted benign site waits for the
+final judgment; an event the pairing sets aside is not made a defect site; every alert carries
+``known_site_m``. :meth:`Pipeline.flush` ends the run: the map learns both rails' record as one
+run, and :attr:`Pipeline.runs` holds what to send (:meth:`Pipeline.checkpoint` takes a long
+run's observations so far). Without a map none of this runs.
 """
 
 from __future__ import annotations
