@@ -397,6 +397,7 @@ def test_a_false_alarm_label_makes_the_site_known_on_the_next_run(tmp_path: Path
         assert [round(s.chainage_m) for s in tm.defects()] == [7]
         # A person says the break at 7 m is a false alarm: the car's next run fetches that.
         _label(db, "f", 7.1, "false_alarm")
+        assert collector.fold_now() == ["f"]  # the folder's thread would within a second
         rep, log = _run(cfg)
         merged = [e for e in log if e["event"] == "trackmap_merged"]
         assert merged and merged[0]["version"] >= 3

@@ -100,8 +100,7 @@ class CollectorConfig:
     queue_max_bytes: int = 32 << 20
     site_radius_m: float = 5.0
     labels_interval_s: float = 1.0
-    """How often (s) new dashboard labels are folded into the fleet maps (and at every
-    track-map query)."""
+    """How often (s) new dashboard labels are folded into the fleet maps."""
 
 
 @dataclass
@@ -166,7 +165,6 @@ class Collector:
         self.store = AlertStore(config.db_path)
         self.fleet_maps = FleetMaps(config.db_path)
         self._version_pubs: dict[str, zenoh.Publisher] = {}
-        self._notices: set[str] = set()  # fleets whose notice the folder is to put
         self._fold_wake = threading.Event()
         self._queue: queue.Queue[_Item] = queue.Queue(maxsize=config.queue_max)
         self._queued_bytes = 0
@@ -524,8 +522,7 @@ class Collector:
         while not self._stop.is_set():
             self._fold_wake.wait(min(1.0, self.config.labels_interval_s))
             self._fold_wake.clear()
-            with self._stats_lock:
-                changed, self._notices = set(self._notices), set()
+            changed: set[str] = set()
             try:
                 while not self._stop.is_set():
                     n, fleets = self.fleet_maps.fold_pending()
@@ -640,14 +637,8 @@ class Collector:
                 raise ValueError(f"{fleet!r} is not a fleet id")
             params = dict(cast("Iterable[tuple[str, str]]", query.parameters))
             vehicle = params.get("vehicle", "")
-            with contextlib.suppress(sqlite3.Error, OSError, ValueError):
-                # A query sees every mark made so far; the notices go from the folder's thread
-                # (no declaring on zenoh's callback thread).
-                changed = self.fleet_maps.fold_labels()
-                if changed:
-                    with self._stats_lock:
-                        self._notices.update(changed)
-                    self._fold_wake.set()
+            # Nothing is folded here: zenoh's thread must not wait on a fold (the folder's
+            # thread folds labels every labels_interval_s and tells the cars).
             payload = self.fleet_maps.reply(fleet)
         except (ValueError, OSError, sqlite3.Error) as exc:
             self.stats.query_errors += 1

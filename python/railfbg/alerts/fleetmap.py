@@ -107,21 +107,27 @@ class FleetMaps:
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=FULL")
             self._db.executescript(_SCHEMA)
+            # Reads (replies to the cars, counts) on their own connection: WAL lets them see
+            # the last commit while a fold holds the writer (a fold takes ~0.2 s a part).
+            self._rdb = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+            self._rdb.execute("PRAGMA busy_timeout=5000")
         except sqlite3.Error as exc:
             raise OSError(f"fleet maps {self.path}: {exc}") from None
         self._lock = threading.Lock()
+        self._rlock = threading.Lock()
         self._cache: dict[str, tuple[int, TrackMap]] = {}
 
     def close(self) -> None:
-        with self._lock:
+        with self._lock, self._rlock:
             self._db.close()
+            self._rdb.close()
 
     # -- reading ---------------------------------------------------------------------------
 
     def row(self, fleet: str) -> tuple[int, int, str] | None:
         """(version, updated_ns, map_json) of ``fleet``, None: no map yet."""
-        with self._lock:
-            r = self._db.execute(
+        with self._rlock:
+            r = self._rdb.execute(
                 "SELECT version, updated_ns, map_json FROM fleet_maps WHERE fleet=?", (fleet,)
             ).fetchone()
         return None if r is None else (int(r[0]), int(r[1]), str(r[2]))
@@ -132,8 +138,8 @@ class FleetMaps:
         return None if r is None else map_from_dict(json.loads(r[2]), f"fleet map {fleet}")
 
     def versions(self) -> dict[str, int]:
-        with self._lock:
-            rows = self._db.execute("SELECT fleet, version FROM fleet_maps").fetchall()
+        with self._rlock:
+            rows = self._rdb.execute("SELECT fleet, version FROM fleet_maps").fetchall()
         return {str(f): int(v) for f, v in rows}
 
     def reply(self, fleet: str) -> bytes | None:
@@ -143,9 +149,9 @@ class FleetMaps:
             return None
         version, updated, map_json = r
         repaired: list[list[float]] = []
-        with self._lock:
-            if self._has_labels():
-                rows = self._db.execute(
+        with self._rlock:
+            if self._has_labels(self._rdb):
+                rows = self._rdb.execute(
                     "SELECT odometer_m, labelled_ns FROM site_labels WHERE fleet=? AND status=? "
                     "ORDER BY n DESC LIMIT ?",
                     (fleet, REPAIRED, MAX_REPAIRS),
@@ -167,12 +173,12 @@ class FleetMaps:
 
     def batches(self, fleet: str | None = None) -> int:
         """Site-observation parts stored (of ``fleet``, or all)."""
-        with self._lock:
+        with self._rlock:
             q = "SELECT COUNT(*) FROM site_batches"
             args: tuple[str, ...] = ()
             if fleet is not None:
                 q, args = q + " WHERE fleet=?", (fleet,)
-            return int(self._db.execute(q, args).fetchone()[0])
+            return int(self._rdb.execute(q, args).fetchone()[0])
 
     # -- writing ---------------------------------------------------------------------------
 
@@ -224,8 +230,8 @@ class FleetMaps:
 
     def pending(self) -> int:
         """Parts stored and not folded yet."""
-        with self._lock:
-            (n,) = self._db.execute("SELECT COUNT(*) FROM site_batches WHERE folded=0").fetchone()
+        with self._rlock:
+            (n,) = self._rdb.execute("SELECT COUNT(*) FROM site_batches WHERE folded=0").fetchone()
         return int(n)
 
     def fold_pending(self, max_parts: int = 8) -> tuple[int, list[str]]:
@@ -267,10 +273,12 @@ class FleetMaps:
             self._cache.update(maps)
         return len(rows), sorted(maps)
 
-    def _has_labels(self) -> bool:
-        r = self._db.execute(
-            "SELECT 1 FROM sqlite_master WHERE type='table' AND name='site_labels'"
-        ).fetchone()
+    def _has_labels(self, db: sqlite3.Connection | None = None) -> bool:
+        r = (
+            (db or self._db)
+            .execute("SELECT 1 FROM sqlite_master WHERE type='table' AND name='site_labels'")
+            .fetchone()
+        )
         return r is not None
 
     def fold_labels(self) -> list[str]:
