@@ -7,6 +7,7 @@ process with their SQLite files, the edge over real captures (test_edge_trackmap
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import itertools
 import json
@@ -435,3 +436,33 @@ def test_folds_survive_a_restart_and_build_on_another_writers_version(tmp_path: 
     got = [(round(s.chainage_m), s.source) for s in map_from_dict(json.loads(row[2])).sites]
     assert got == [(50, "asset"), (90, "learned")]  # built on the other writer's map
     fm.close()
+
+
+def test_a_checkpointed_run_gives_the_wayside_the_cars_sites(tmp_path: Path) -> None:
+    port = free_port()
+    cap = burst_capture(
+        tmp_path / "r.rfbg", 1.3, [(2, 0.3, JOINT_SMALL), (2, 0.7, BREAK), (5, 1.0, JOINT_SMALL)]
+    )
+    cfg = _edge(tmp_path, cap, port)
+    assert cfg.track_map is not None
+    cfg = dataclasses.replace(
+        cfg, track_map=dataclasses.replace(cfg.track_map, fetch=False, checkpoint_s=0.3)
+    )
+    collector = _collector(tmp_path / "wayside.sqlite", port, keys={"f/car-1": SECRET})
+    try:
+        rep, _ = _run(cfg)
+        assert rep.drained and rep.track_map["checkpoints"] == 4
+        assert collector.stats.sites_stored == rep.track_map["site_parts_queued"] == 5
+        collector.fold_now()
+        theirs = collector.fleet_maps.get("f")
+    finally:
+        collector.close()
+    ours = TrackMap.load(tmp_path / "line.json")
+    assert theirs is not None and theirs.runs == 5 and ours.runs == 1
+
+    def where(tm: TrackMap) -> list[tuple[float, str, str, str]]:
+        return [(round(s.chainage_m, 2), s.rail, s.source, s.kind) for s in tm.sites]
+
+    assert where(theirs) == where(ours) and ("defect", "break") in {
+        (s.source, s.kind) for s in ours.sites
+    }
