@@ -466,3 +466,28 @@ def test_a_checkpointed_run_gives_the_wayside_the_cars_sites(tmp_path: Path) -> 
     assert where(theirs) == where(ours) and ("defect", "break") in {
         (s.source, s.kind) for s in ours.sites
     }
+
+
+@pytest.mark.parametrize(
+    "reply",
+    [
+        b"[" * 100_000,
+        b'{"schema": "railfbg.trackmap.reply", "fleet": "g", "map_version": 1, "updated_ns": 0}',
+        b'{"schema": "railfbg.trackmap.reply", "fleet": "f", "map_version": "1", "updated_ns": 0}',
+        json.dumps({"schema": "railfbg.trackmap.reply", "fleet": "f", "map_version": 1,
+                    "updated_ns": 0, "map": {**TrackMap().to_dict(), "sites": [
+                        {**Site(5.0).to_dict(), "suu": "x"}]}}).encode(),
+        json.dumps({"schema": "railfbg.trackmap.reply", "fleet": "f", "map_version": 1,
+                    "updated_ns": 0, "map": {**TrackMap().to_dict(), "sites": [
+                        {**Site(5.0).to_dict(), "colour": 1}]}}).encode(),
+        json.dumps({"schema": "railfbg.trackmap.reply", "fleet": "f", "map_version": 1,
+                    "updated_ns": 0, "repaired": [["a", 1]], "map": TrackMap().to_dict()}).encode(),
+    ],
+    ids=["nested", "other fleet", "version text", "text in a sum", "unknown field", "repaired"],
+)  # fmt: skip
+def test_a_bad_reply_is_a_trackmap_error(reply: bytes) -> None:
+    from railfbg.detect.trackmap import TrackMapError
+    from railfbg.edge.mapsync import parse_reply
+
+    with pytest.raises(TrackMapError):
+        parse_reply(reply, "f")

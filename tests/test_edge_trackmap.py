@@ -182,9 +182,21 @@ def test_rails_follow_the_config(tmp_path: Path) -> None:
     assert {(3, "right"), (6, "left")} <= sites and (3, "left") not in sites
 
 
-def test_a_corrupt_map_stops_the_start_and_check_names_it(tmp_path: Path) -> None:
+BAD_SITE = {"chainage_m": 5.0, "n": 1, "sy": ["x"], "suy": [0.0], "syy": [0.0]}
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        '{"format": "railfbg.trackmap", "version": 1, "sites": [{"chain',
+        json.dumps({"format": "railfbg.trackmap", "version": 1, "runs": 1, "max_sites": 10,
+                    "tolerance_m": 1.5, "sites": [BAD_SITE]}),
+    ],
+    ids=["truncated", "a string in a signature"],
+)  # fmt: skip
+def test_a_corrupt_map_stops_the_start_and_check_names_it(tmp_path: Path, text: str) -> None:
     path = tmp_path / "line.json"
-    path.write_text('{"format": "railfbg.trackmap", "version": 1, "sites": [{"chain')
+    path.write_text(text)
     cap = burst_capture(tmp_path / "r.rfbg", 0.2, [])
     cfg = _config(tmp_path, cap, TrackMapSection(path, fetch=False))
     with pytest.raises(TrackMapError, match=str(path)) as e:

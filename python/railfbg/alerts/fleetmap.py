@@ -24,6 +24,7 @@ when the wayside's was cleared after the car last saw it (railfbg.edge.mapsync).
 from __future__ import annotations
 
 import json
+import math
 import sqlite3
 import threading
 import time
@@ -79,21 +80,56 @@ CREATE TABLE IF NOT EXISTS fleet_map_labels (fleet TEXT PRIMARY KEY, label_n INT
 """
 
 
+MAX_MAP_SITES = 100_000
+MAX_SCALES = 16
+
+
+def _finite(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def check_map(tm: TrackMap, where: str = "track map") -> TrackMap:
+    """``tm`` if every number in it is one the detector can use (types, finiteness, bounds:
+    what ``TrackMap.load`` does not check), else TrackMapError naming ``where`` and the site:
+    a map from a file or the wire must not fail later inside a detector run."""
+    if len(tm.sites) > MAX_MAP_SITES or not 1 <= tm.max_sites <= MAX_MAP_SITES:
+        raise TrackMapError(f"{where}: more than {MAX_MAP_SITES} sites")
+    if not 0 < tm.tolerance_m <= 100 or tm.runs < 0:
+        raise TrackMapError(f"{where}: tolerance_m {tm.tolerance_m} or runs {tm.runs} out of range")
+    for i, s in enumerate(tm.sites):
+        ok = (
+            _finite(s.chainage_m)
+            and all(_finite(v) for v in (s.su, s.suu))
+            and all(isinstance(v, int) and not isinstance(v, bool) and v >= -1
+                    for v in (s.n, s.runs_seen, s.runs_passed, s.first_run, s.last_run))
+            and all(isinstance(v, float) for v in (s.first_time, s.last_time))
+            and isinstance(s.kind, str) and len(s.kind) <= 64 and isinstance(s.was, str)
+            and isinstance(s.marked_known, bool)
+            and all(isinstance(x, list) and len(x) <= MAX_SCALES and all(_finite(v) for v in x)
+                    for x in (s.sy, s.suy, s.syy))
+        )  # fmt: skip
+        if not ok:
+            raise TrackMapError(f"{where}: site {i} at {s.chainage_m!r}: a field of the wrong kind")
+    return tm
+
+
 def map_from_dict(d: Any, where: str = "track map") -> TrackMap:
-    """A :class:`TrackMap` from ``TrackMap.to_dict()``'s layout; TrackMapError otherwise."""
+    """A :class:`TrackMap` from ``TrackMap.to_dict()``'s layout (checked by :func:`check_map`);
+    TrackMapError otherwise."""
     if not isinstance(d, dict) or d.get("format") != FORMAT:
         raise TrackMapError(f"{where}: not a track map (format is not {FORMAT!r})")
     if d.get("version") != VERSION:
         raise TrackMapError(f"{where}: track map version {d.get('version')!r} unsupported")
     try:
-        return TrackMap(
+        tm = TrackMap(
             [Site.from_dict(s) for s in d["sites"]],
             runs=int(d["runs"]),
             max_sites=int(d["max_sites"]),
             tolerance_m=float(d["tolerance_m"]),
         )
-    except (KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError, OverflowError) as exc:
         raise TrackMapError(f"{where}: bad track map contents ({exc})") from None
+    return check_map(tm, where)
 
 
 class FleetMaps:

@@ -59,10 +59,11 @@ def _track_map(cfg: EdgeConfig, rep: CheckReport) -> None:
         else:
             rep.notes.append(f"track map {tc.path}: none yet (made at the first run's end)")
         return
+    from railfbg.alerts.fleetmap import check_map
     from railfbg.detect.trackmap import TrackMap, TrackMapError
 
     try:
-        tm = TrackMap.load(tc.path)
+        tm = check_map(TrackMap.load(tc.path), str(tc.path))
     except TrackMapError as exc:
         rep.problems.append(f"{where}: {exc}")
         return

@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass, field
 from types import FrameType
 from typing import Any, TextIO
 
+from railfbg.alerts.fleetmap import check_map
 from railfbg.alerts.observations import batches_of_run
 from railfbg.alerts.publisher import Publisher, PublisherConfig
 from railfbg.alerts.schema import AlertError, validate_for_outbox
@@ -144,7 +145,9 @@ class Runtime:
         tc = config.track_map
         if tc is not None:
             # A corrupt file is a TrackMapError (a ValueError) naming it: the start stops.
-            self.track_map = TrackMap.load(tc.path) if tc.path.exists() else TrackMap()
+            self.track_map = (
+                check_map(TrackMap.load(tc.path), str(tc.path)) if tc.path.exists() else TrackMap()
+            )
         self.map_version = 0  # the fleet map version merged into ours (0: none)
         self.mapsync: Any = None
         self.sites_queued = 0
