@@ -415,8 +415,8 @@ def test_route_judging_counts_each_alarm_where_it_falls() -> None:
 def test_coverage_counts_the_runs_over_each_stretch_and_round_trips(tmp_path: Path) -> None:
     tm = TrackMap([Site(150.0, "left", "frog", "asset"), Site(60.0, "", "bolted_joint", "asset")])
     for span in ((0.0, 100.0), (50.0, 200.0), (-10.0, 20.0)):
-        tm.observe([], span, rail="left")
-    tm.observe([], (0.0, 200.0), rail="right")  # the car's other side: its own rail's count
+        tm.observe([], span, rails="left")
+    tm.observe([], (0.0, 200.0), rails="right")  # the other rail: its own count
     assert tm.coverage["left"] == [
         (-10.0, 0.0, 1),
         (0.0, 20.0, 2),
@@ -427,8 +427,11 @@ def test_coverage_counts_the_runs_over_each_stretch_and_round_trips(tmp_path: Pa
     assert [tm.passes_at(x, "left") for x in (-5, 10, 30, 75, 150, 250)] == [1, 2, 1, 2, 1, 0]
     assert [tm.passes_at(x, "right") for x in (-5, 10, 150)] == [0, 1, 1]
     assert tm.passes_at(10.0) == 0  # no run of an unknown rail
+    # A car's two axle boxes as one run over both rails: each rail's count, each site once.
+    tm.observe([], (0.0, 200.0), rails=("left", "right"))
+    assert (tm.passes_at(150.0, "left"), tm.passes_at(150.0, "right")) == (2, 2)
     # A site is passed by the runs over its rail; a site of either rail by every run.
-    assert [s.runs_passed for s in tm.sites] == [3, 1]
+    assert [s.runs_passed for s in tm.sites] == [4, 2]
     tm.save(tmp_path / "m.json")
     assert TrackMap.load(tmp_path / "m.json").coverage == tm.coverage
     # A map written before coverage existed loads with none.
@@ -446,8 +449,8 @@ def test_coverage_counts_the_runs_over_each_stretch_and_round_trips(tmp_path: Pa
 def test_a_new_site_counts_the_runs_that_passed_it_before() -> None:
     tm = TrackMap()
     for _ in range(3):
-        tm.observe([], (0.0, 100.0), rail="left")
-    tm.observe([Observation(30.0, np.zeros(4), "none", "left")], (0.0, 100.0), rail="left")
+        tm.observe([], (0.0, 100.0), rails="left")
+    tm.observe([Observation(30.0, np.zeros(4), "none", "left")], (0.0, 100.0), rails="left")
     (site,) = tm.sites
     assert (site.runs_seen, site.runs_passed) == (1, 4)
     assert site.confidence == pytest.approx(1 / 5)

@@ -36,6 +36,9 @@ from railfbg.detect.trackmap import Observation, Site, TrackMap, peaks_of
 FloatArray = npt.NDArray[np.float64]
 ALIGN_WINDOW = 400
 """Candidates the running alignment uses (the latest): bounded work per candidate."""
+ALIGN_REACH_M = 5.0
+"""How far (m) a candidate may lie from a landmark and still align the run on it (the
+alignment's offset range)."""
 VIGILANT_RUNS = 2
 """Runs that must have passed a place, seeing nothing there, before it is judged vigilantly."""
 SHADOW_M = 3.0
@@ -81,6 +84,7 @@ class RunMemory:
         self._levels = features.levels
         self._marks = track_map.landmarks(rail)
         self._odo: list[float] = []
+        self._anchors: list[float] = []  # odometer m of the candidates like a landmark nearby
         self._peaks: list[FloatArray] = []
         self._kinds: list[str] = []
         self._speeds: list[float] = []
@@ -89,11 +93,16 @@ class RunMemory:
         self._held: list[Event] = []
         self._by_start: dict[int, int] = {}
         self._alarms: list[tuple[float, str]] = []  # odometer m, kind
+        self._alarm_candidates: list[int] = []  # the candidate of each alarm (set_aside)
         self._span: list[float] = []
         self._changes: list[Event] = []  # change events of candidates the network called none
         self._decision = decision if decision is not None and decision.vigilant else None
         self._vigilant: dict[int, Event] = {}  # candidate -> its call at the vigilant point
         self.alignment: Alignment = IDENTITY
+        self.record: tuple[
+            list[Observation], tuple[float, float] | None, list[tuple[float, str, str]]
+        ] = ([], None, [])
+        """What :meth:`finish` gave (or would give) the map."""
 
     def seen(
         self,
@@ -118,8 +127,9 @@ class RunMemory:
         self._peaks.append(peaks_of(c.features, self._set, self._levels))
         self._kinds.append(kind)
         self._speeds.append(self._speed(t))
-        if self._marks.size:
-            self.alignment = align(self._odo[-ALIGN_WINDOW:], self._marks)
+        if self._marks.size and self._anchors_on(position_m):
+            self._anchors.append(position_m)
+            self.alignment = align(self._anchors[-ALIGN_WINDOW:], self._marks)
         if kind == "none":
             # The network saw nothing, but a known site's grown signature is still reported.
             pos = float(self.alignment.apply(position_m))
@@ -132,6 +142,17 @@ class RunMemory:
             ):
                 e = Event(t, position_m, "crack", 0.0, c.amplitude, candidate=c.start)
                 self._changes.append(e)
+
+    def _anchors_on(self, position_m: float) -> bool:
+        """Whether the candidate just seen at odometer ``position_m`` may align the run: a
+        benign site lies within :data:`ALIGN_REACH_M` and the candidate's signature is like
+        it. Something unlike the landmark beside it (a break 4 m past a joint) is not evidence
+        that the odometer is off, and must not be moved onto the joint."""
+        near = self.alignment.apply(position_m)
+        site = self.map.near(float(near), self.rail, ALIGN_REACH_M)
+        if site is None or site.is_defect:
+            return False
+        return site.compare(self._peaks[-1], self._speeds[-1]) == "like"
 
     def _speed(self, t: float) -> float:
         """m/s over the half second before ``t`` (what the odometer knows by then)."""
@@ -206,14 +227,26 @@ class RunMemory:
                 known = like and trusted(site)
             if not known:
                 self._alarms.append((e.position_m, e.kind))
+                self._alarm_candidates.append(e.candidate)
             out.append(dataclasses.replace(e, position_m=pos, known=known, change=change))
         return out
 
-    def finish(self, now: float | None = None) -> list[Event]:
+    def set_aside(self, candidate: int) -> None:
+        """The caller did not report the alarm of ``candidate`` (the edge's two-rail pairing
+        set it aside as a feature across both rails): its site is not made a defect site."""
+        keep = [i for i, c in enumerate(self._alarm_candidates) if c != candidate]
+        self._alarms = [self._alarms[i] for i in keep]
+        self._alarm_candidates = [self._alarm_candidates[i] for i in keep]
+
+    def finish(self, now: float | None = None, learn: bool = True) -> list[Event]:
         """End of the run: the map learns what the run saw (module doc). Returns the events
-        held (``defer``), judged on the whole run's alignment, else []."""
-        if self._marks.size and self._odo:
-            self.alignment = align(self._odo, self._marks)
+        held (``defer``), judged on the whole run's alignment, else []. ``learn`` False: the
+        map is left as it is and what it would learn is kept in :attr:`record` (observations,
+        span, alarms: the arguments of :meth:`TrackMap.observe`, over this memory's
+        :attr:`rail`), for a caller that joins several runs' records into one (the edge's two
+        rails) or sends them on."""
+        if self._marks.size and self._anchors:
+            self.alignment = align(self._anchors, self._marks)
         held: list[Event] = []
         if self._defer:
             self._defer, events, self._held = False, self._held, []
@@ -228,5 +261,7 @@ class RunMemory:
             lo, hi = fix(min(self._span)), fix(max(self._span))
             span = (float(lo), float(hi))
         alarms = [(float(fix(x)), k, self.rail) for x, k in self._alarms]
-        self.map.observe(obs, span, alarms, time.time() if now is None else now, self.rail)
+        self.record = (obs, span, alarms)
+        if learn:
+            self.map.observe(obs, span, alarms, time.time() if now is None else now, self.rail)
         return held

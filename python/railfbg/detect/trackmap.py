@@ -304,14 +304,20 @@ class TrackMap:
             raise TrackMapError(f"{p}: cannot read ({exc.strerror or exc})") from None
         except (ValueError, UnicodeDecodeError) as exc:
             raise TrackMapError(f"{p}: not a track map (not JSON: {exc})") from None
+        return cls.parse(data, str(p))
+
+    @classmethod
+    def parse(cls, data: Any, where: str) -> TrackMap:
+        """The map of a decoded file or message (:meth:`to_dict`'s layout, format and
+        version checked); anything else is a :class:`TrackMapError` starting with ``where``."""
         if not isinstance(data, dict) or data.get("format") != FORMAT:
-            raise TrackMapError(f"{p}: not a track map (format is not {FORMAT!r})")
+            raise TrackMapError(f"{where}: not a track map (format is not {FORMAT!r})")
         if data.get("version") != VERSION:
-            raise TrackMapError(f"{p}: track map version {data.get('version')!r} unsupported")
+            raise TrackMapError(f"{where}: track map version {data.get('version')!r} unsupported")
         try:
             return cls.from_dict(data)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise TrackMapError(f"{p}: bad track map contents ({exc})") from None
+        except (KeyError, TypeError, ValueError, OverflowError) as exc:
+            raise TrackMapError(f"{where}: bad track map contents ({exc})") from None
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrackMap:
@@ -498,20 +504,23 @@ class TrackMap:
         span_m: tuple[float, float] | None,
         alarms: Sequence[tuple[float, str, str]] = (),
         now: float | None = None,
-        rail: str = "",
+        rails: str | Sequence[str] = "",
     ) -> None:
-        """Record one run over ``rail`` ("" unknown): every candidate it saw
-        (``observations``, corrected positions), the span it covered (m, for the coverage and
-        the ``runs_passed`` of the sites on that rail) and its ``alarms`` (position m, kind,
-        rail: the events not known), whose sites become defect sites. Then bound the map."""
+        """Record one run over ``rails`` (a rail, or the rails of a car's axle boxes that ran
+        together; "" unknown): every candidate it saw (``observations``, corrected positions),
+        the span it covered (m, for the coverage of each rail and the ``runs_passed`` of the
+        sites on them) and its ``alarms`` (position m, kind, rail: the events not known), whose
+        sites become defect sites. Then bound the map."""
         self.runs += 1
         run = self.runs
         t = float(now) if now is not None else float("nan")
+        covered = (rails,) if isinstance(rails, str) else tuple(dict.fromkeys(rails))
         if span_m is not None:
             lo, hi = min(span_m), max(span_m)
-            self._cover(lo, hi, rail)
+            for rail in covered:
+                self._cover(lo, hi, rail)
             for s in self.sites:
-                on_rail = not (rail and s.rail and s.rail != rail)
+                on_rail = any(not (r and s.rail and s.rail != r) for r in covered)
                 if on_rail and lo - self.tolerance_m <= s.chainage_m <= hi + self.tolerance_m:
                     s.runs_passed += 1
         seen: set[int] = set()
@@ -521,7 +530,7 @@ class TrackMap:
             if found is None:
                 s = Site(float(o.position_m), o.rail, "feature", "learned")
                 # Every run the coverage counts here passed it, seeing nothing (and this one).
-                s.runs_passed = max(1, self.passes_at(s.chainage_m, rail))
+                s.runs_passed = max(1, self.passes_at(s.chainage_m, o.rail))
                 self._insert(s)
                 created.add(id(s))
             else:

@@ -131,22 +131,6 @@ class FleetMap:
     map: TrackMap
 
 
-def map_from_dict(data: Any, where: str) -> TrackMap:
-    """A :class:`TrackMap` from ``TrackMap.to_dict()``'s layout (what :meth:`TrackMap.load`
-    reads from a file: :meth:`TrackMap.from_dict` after the same format checks); anything else
-    is a :class:`TrackMapError` starting with ``where``."""
-    from railfbg.detect.trackmap import FORMAT, VERSION, TrackMap, TrackMapError
-
-    if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise TrackMapError(f"{where}: not a track map (format is not {FORMAT!r})")
-    if data.get("version") != VERSION:
-        raise TrackMapError(f"{where}: track map version {data.get('version')!r} unsupported")
-    try:
-        return TrackMap.from_dict(data)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise TrackMapError(f"{where}: bad track map contents ({exc})") from None
-
-
 def fleet_map_versions(db: sqlite3.Connection) -> dict[str, int]:
     """fleet -> version of every row of ``fleet_maps`` ({} when the table is absent)."""
     try:
@@ -161,7 +145,7 @@ def fleet_map_versions(db: sqlite3.Connection) -> dict[str, int]:
 def read_fleet_map(db: sqlite3.Connection, fleet: str, where: str) -> FleetMap | None:
     """The fleet's map, or None when the table or the fleet's row is absent (no map yet). A
     row that does not hold a map is a :class:`TrackMapError` naming ``where`` and the fleet."""
-    from railfbg.detect.trackmap import TrackMapError
+    from railfbg.detect.trackmap import TrackMap, TrackMapError
 
     try:
         row = db.execute(
@@ -178,7 +162,7 @@ def read_fleet_map(db: sqlite3.Connection, fleet: str, where: str) -> FleetMap |
         data = json.loads(row[2])
     except (TypeError, ValueError) as exc:
         raise TrackMapError(f"{at}: not JSON ({exc})") from None
-    return FleetMap(fleet, int(row[0]), int(row[1]), map_from_dict(data, at))
+    return FleetMap(fleet, int(row[0]), int(row[1]), TrackMap.parse(data, at))
 
 
 def _open_db(path: Path, write: bool) -> sqlite3.Connection:
