@@ -397,6 +397,13 @@ def test_demo_runs_end_to_end(tmp_path: Path) -> None:
     r = _cli("demo", "-o", tmp_path, "--length", "300", timeout=400)
     assert r.returncode in (0, 1), r.stderr
     assert "wayside:" in r.stdout and "crack" in r.stdout
+    # The car knows its line: the map learned from 3 earlier runs (one per rail each: detect
+    # runs one axle box), then this run (the car's pipeline: both axle boxes, one run).
+    assert "learning the line from 3 earlier runs" in r.stdout and "table: " in r.stdout
+    from railfbg.detect import TrackMap
+
+    tm = TrackMap.load(tmp_path / "trackmap.json")
+    assert {s.rail for s in tm.sites} == {"left", "right"} and tm.runs == 2 * 3 + 1
     # The progress line follows the stream's own samples: it ends at the trip's end, not past.
     at = [float(m) for m in re.findall(r"\bat +([0-9.]+) m ", r.stdout)]
     assert at and at == sorted(at) and 250.0 < at[-1] <= 300.0

@@ -24,7 +24,8 @@ The rules (docs/detection.md, "Track memory"):
 - the map also keeps its *coverage*: how many runs over each rail have passed each stretch of
   the line (:meth:`TrackMap.passes_at`), so that a detector knows where the map has looked and
   found nothing (railfbg.detect.memory judges a new candidate there at the vigilant operating
-  point). A run is one axle box's pass: the two sides of a car are two runs, one per rail.
+  point). A run covers the rails of the axle boxes that made it: ``Detector.detect`` is one
+  axle box's run over its rail, the car's pipeline records both of its axle boxes as one run.
 
 Files are JSON (format ``railfbg.trackmap``, version 1), written atomically.
 """

@@ -50,7 +50,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
             "Simulate a 2 km trip (a crack, a break, joints, a frog and a switch), play it as "
             "a 1 MS/s interrogator over UDP on loopback with CAN speed on a virtual bus, run "
             "the edge chain on it and publish to a wayside collector over zenoh, all in this "
-            "command; then print truth against detections and write plots."
+            "command; then print truth against detections and write plots. The car knows the "
+            "line: its track map is first learned from earlier runs without the defects."
         ),
     )
     d.add_argument("-o", "--output", type=Path, default=Path("out/demo"), help="folder")
@@ -60,6 +61,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     d.add_argument("--length", type=float, dest="length_m", help=argparse.SUPPRESS)
     d.add_argument("--loss", type=float, default=0.0, help="datagram loss probability")
     d.add_argument("--seed", type=int, default=7)
+    d.add_argument(
+        "--history",
+        type=int,
+        default=3,
+        help="earlier runs of the line the track map is learned from (default 3; 0: none)",
+    )
     d.set_defaults(handler=_demo)
 
     p = sub.add_parser(
@@ -155,12 +162,19 @@ def _print(d: dict[str, Any]) -> None:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from railfbg.errors import CommandError
+    from railfbg.errors import CommandError, UsageError
     from railfbg.testbed.demo import DemoError, run_demo
 
+    if not 0 <= args.history <= 20:
+        raise UsageError(f"--history {args.history}: must be 0..20 runs")
     try:
         return run_demo(
-            args.output, speed=args.speed_mps, length=args.length_m, loss=args.loss, seed=args.seed
+            args.output,
+            speed=args.speed_mps,
+            length=args.length_m,
+            loss=args.loss,
+            seed=args.seed,
+            history=args.history,
         )
     except DemoError as exc:
         raise CommandError(str(exc)) from None

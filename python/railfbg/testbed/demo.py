@@ -6,6 +6,12 @@ on both axle boxes -> alerts through the durable outbox -> zenoh -> a wayside co
 Then truth against detections (class, position error, latency from the datagram that carried
 the impact to the alert stored and acknowledged at the wayside) and plots, in the output folder.
 
+A car runs the same line every day: before the trip the demo learns the line's track map from
+``history`` earlier runs of it without its defects (railfbg.testbed.history), and the edge
+uses that map (``[track_map]``): the joints, the frog and the switch are known and raise no
+alarm, the crack and the break are new. ``history=0``: the car meets the line for the first
+time. The table is "all ok" when every defect is called what it is and nothing else alarms.
+
 Latency is measured on the wall clock from when that datagram went on the wire, not from its
 timestamp: on a loaded machine the simulated interrogator falls behind its own clock (the
 simulator cannot keep up), and the trip clock would count that lag as the car's.
@@ -29,7 +35,7 @@ import numpy.typing as npt
 
 from railfbg.alerts.collector import Collector, CollectorConfig
 from railfbg.alerts.link import LinkConfig
-from railfbg.edge.config import AlertsSection, EdgeConfig, InterrogatorSection
+from railfbg.edge.config import AlertsSection, EdgeConfig, InterrogatorSection, TrackMapSection
 from railfbg.edge.engine import FeatureBlock
 from railfbg.edge.pipeline import Detection, outcomes
 from railfbg.edge.runtime import JsonLog, Runtime
@@ -138,17 +144,33 @@ def run_demo(
     length: float = 2000.0,
     loss: float = 0.0,
     seed: int = 7,
+    history: int = 3,
     quiet: bool = False,
 ) -> int:
-    """Run the demo into folder ``out``; returns the exit status (0: every defect found)."""
+    """Run the demo into folder ``out``; returns the exit status (0: the table is all ok:
+    every defect found as what it is, nothing else alarmed)."""
+    from railfbg.testbed.history import history_speeds, learn_line
     from railfbg.testbed.interrogator_sim import PlayReport, play
 
     out.mkdir(parents=True, exist_ok=True)
     for stale in ("outbox.sqlite", "wayside.sqlite"):
         for suffix in ("", "-wal", "-shm"):
             (out / (stale + suffix)).unlink(missing_ok=True)
+    map_path = out / "trackmap.json"
+    map_path.unlink(missing_ok=True)
     say = (lambda *a: None) if quiet else print
     trip = demo_trip(length, speed, seed)
+    track_map = None
+    if history > 0:
+        speeds = history_speeds(history)
+        say(
+            f"railfbg demo: learning the line from {history} earlier runs without its defects "
+            f"(at {', '.join(f'{trip.speed * f:.1f}' for f in speeds)} m/s) ..."
+        )
+        tm = learn_line(trip, speeds=speeds, seed=seed)
+        tm.save(map_path)
+        say(f"  track map: {len(tm)} sites on both rails -> {map_path}")
+        track_map = TrackMapSection(map_path, fetch=False)
     model = InterrogatorModel(seed=trip.interrogator_seed)
     cal_path = out / "calibration.json"
     model.calibration().save(cal_path)
@@ -168,6 +190,7 @@ def run_demo(
         alerts=AlertsSection(outbox=out / "outbox.sqlite", link=LinkConfig(connect=[endpoint])),
         vehicle_bus=VehicleConfig(interface="virtual", channel=channel, stale_s=1.0, clock="bus"),
         source_file="demo",
+        track_map=track_map,
     )
     log_file = (out / "edge.log").open("w")
     rt = Runtime(cfg, log=JsonLog(log_file))
@@ -261,8 +284,9 @@ def run_demo(
         )
     plots = _plots(rec, rows, trip, out, rt.pipeline.fs)
     say(f"plots: {', '.join(str(p) for p in plots)}")
-    found_all = all(r["detected"] != "none" for r in rows if r["truth"] != "none")
-    return 0 if found_all else 1
+    wrong = [r for r in rows if r["truth"] != r["detected"]]
+    say("table: all ok" if not wrong else f"table: {len(wrong)} of {len(rows)} rows not ok")
+    return 0 if not wrong else 1
 
 
 def _latency(d: Detection, acked: dict[str, float], sent_at: dict[int, float], play: Any) -> float:

@@ -23,6 +23,18 @@ from railfbg.testbed.trip import Trip
 
 HISTORY_SPEEDS = (0.85, 1.0, 1.15)
 """History runs' speeds, as fractions of the trip's (a line is run at about its line speed)."""
+
+
+def history_speeds(n: int) -> tuple[float, ...]:
+    """``n`` speed factors spread over :data:`HISTORY_SPEEDS`' range (1: the trip's own)."""
+    if n < 1:
+        raise ValueError(f"history runs must be >= 1, not {n}")
+    if n == 1:
+        return (1.0,)
+    lo, hi = HISTORY_SPEEDS[0], HISTORY_SPEEDS[-1]
+    return tuple(round(lo + (hi - lo) * k / (n - 1), 4) for k in range(n))
+
+
 HISTORY_SNR = 100.0
 """White-noise power ratio added to the history runs (the interrogator's noise is about this)."""
 SQUAT_KINDS = ("squat",)
