@@ -127,7 +127,7 @@ class RunMemory:
         self._peaks.append(peaks_of(c.features, self._set, self._levels))
         self._kinds.append(kind)
         self._speeds.append(self._speed(t))
-        if self._marks.size and self._anchors_on(position_m):
+        if self._marks.size and self._anchors_on(position_m, kind):
             self._anchors.append(position_m)
             self.alignment = align(self._anchors[-ALIGN_WINDOW:], self._marks)
         if kind == "none":
@@ -143,16 +143,17 @@ class RunMemory:
                 e = Event(t, position_m, "crack", 0.0, c.amplitude, candidate=c.start)
                 self._changes.append(e)
 
-    def _anchors_on(self, position_m: float) -> bool:
-        """Whether the candidate just seen at odometer ``position_m`` may align the run: a
-        benign site lies within :data:`ALIGN_REACH_M` and the candidate's signature is like
-        it. Something unlike the landmark beside it (a break 4 m past a joint) is not evidence
-        that the odometer is off, and must not be moved onto the joint."""
+    def _anchors_on(self, position_m: float, kind: str) -> bool:
+        """Whether the candidate just seen at odometer ``position_m``, called ``kind`` at the
+        default point, may align the run: anything the detector let pass, and a defect call
+        only where its signature is like the benign site within :data:`ALIGN_REACH_M`. A
+        defect unlike the landmark beside it (a break 4 m past a joint) is no evidence that
+        the odometer is off, and must not be moved onto the joint."""
+        if kind == "none":
+            return True
         near = self.alignment.apply(position_m)
-        site = self.map.near(float(near), self.rail, ALIGN_REACH_M)
-        if site is None or site.is_defect:
-            return False
-        return site.compare(self._peaks[-1], self._speeds[-1]) == "like"
+        site = self.map.near(float(near), self.rail, ALIGN_REACH_M, benign=True)
+        return site is not None and site.compare(self._peaks[-1], self._speeds[-1]) == "like"
 
     def _speed(self, t: float) -> float:
         """m/s over the half second before ``t`` (what the odometer knows by then)."""

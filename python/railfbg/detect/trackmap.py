@@ -389,16 +389,20 @@ class TrackMap:
     # -- queries and marks -----------------------------------------------------------------
 
     def near(
-        self, position_m: float, rail: str = "", tolerance_m: float | None = None
+        self,
+        position_m: float,
+        rail: str = "",
+        tolerance_m: float | None = None,
+        benign: bool = False,
     ) -> Site | None:
         """The nearest site on ``rail`` (either side unknown matches any) within the tolerance
         of ``position_m``, or None. A defect site wins over a benign one in reach: what is near
-        a defect is judged by the defect."""
+        a defect is judged by the defect. ``benign``: the nearest benign site, defects aside."""
         tol = self.tolerance_m if tolerance_m is None else tolerance_m
         best: Site | None = None
         for s in self.sites:
             d = abs(s.chainage_m - position_m)
-            if d > tol or (rail and s.rail and s.rail != rail):
+            if d > tol or (rail and s.rail and s.rail != rail) or (benign and s.is_defect):
                 continue
             if (
                 best is None

@@ -46,7 +46,7 @@ from railfbg.detect.backend import DetectorBackend
 from railfbg.detect.detector import DEFAULT_MODEL, Detector
 from railfbg.detect.events import Event
 from railfbg.detect.memory import RunMemory, trusted
-from railfbg.detect.trackmap import Observation, Site, TrackMap
+from railfbg.detect.trackmap import Observation, TrackMap
 from railfbg.edge.engine import FeatureBlock
 
 FloatArray = npt.NDArray[np.float64]
@@ -149,19 +149,6 @@ class SideStats:
 RunRecord = tuple[list[Observation], tuple[float, float] | None, list[tuple[float, str, str]]]
 """One run's record for a track map: observations, span (m) and alarms (position m, kind,
 rail), the arguments of :meth:`TrackMap.observe`."""
-
-
-def nearest_benign(track_map: TrackMap, position_m: float, rail: str) -> Site | None:
-    """The nearest benign site on ``rail`` (either side "" matches any) within the map's
-    tolerance of ``position_m`` (m), or None."""
-    best: Site | None = None
-    for s in track_map.sites:
-        d = abs(s.chainage_m - position_m)
-        if s.is_defect or d > track_map.tolerance_m or (rail and s.rail and s.rail != rail):
-            continue
-        if best is None or d < abs(best.chainage_m - position_m):
-            best = s
-    return best
 
 
 @dataclass(frozen=True)
@@ -541,7 +528,7 @@ class Pipeline:
             self.stats[side].changes += bool(e.change)
         known_site = None
         if self.track_map is not None and math.isfinite(e.position_m):
-            site = nearest_benign(self.track_map, e.position_m, self.rails[side])
+            site = self.track_map.near(e.position_m, self.rails[side], benign=True)
             known_site = None if site is None else abs(site.chainage_m - e.position_m)
         kind = early.kind if stage == "withdrawn" and early is not None else e.kind
         # The excerpt: the last samples of this side around the event, as far as they reach.
