@@ -240,13 +240,17 @@ def test_hostile_observation_payloads_are_refused_counted_and_do_not_stop_it(
     )
     try:
         with zenoh.open(LinkConfig(connect=[f"tcp/127.0.0.1:{port}"]).to_zenoh()) as s:
+            # BLOCK, as the car's publisher: the default (DROP) may drop the puts queued behind
+            # the oversized one, and the test would wait for what never went out.
+            block = zenoh.CongestionControl.BLOCK
             for reason, k, payload, att in sent:
                 if att is None and reason not in ("bad_signature", "unknown_vehicle"):
                     att = sign(SECRET if "car-1" in k else OTHER, k, payload)
-                p = s.declare_publisher(k)
+                p = s.declare_publisher(k, congestion_control=block)
                 wait_until(lambda p=p: bool(p.matching_status.matching), 10, "the collector")
                 p.put(payload, attachment=att)
-            p = s.declare_publisher(key)
+            p = s.declare_publisher(key, congestion_control=block)
+            wait_until(lambda p=p: bool(p.matching_status.matching), 10, "the collector")
             p.put(good_payload, attachment=sign(SECRET, key, good_payload))
             wait_until(lambda: collector.stats.sites_stored == 1, 15, "the good part stored")
             wait_until(
