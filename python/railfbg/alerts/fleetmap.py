@@ -32,6 +32,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from railfbg.alerts.db import open_durable
 from railfbg.alerts.observations import SiteBatch
 from railfbg.detect.trackmap import MAX_COVERAGE, TrackMap, TrackMapError
 
@@ -127,11 +128,7 @@ class FleetMaps:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         try:
-            self._db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
-            self._db.execute("PRAGMA busy_timeout=5000")
-            self._db.execute("PRAGMA journal_mode=WAL")
-            self._db.execute("PRAGMA synchronous=FULL")
-            self._db.executescript(_SCHEMA)
+            self._db = open_durable(self.path, _SCHEMA)
             # Reads (replies to the cars, counts) on their own connection: WAL lets them see
             # the last commit while a fold holds the writer (a fold takes ~0.2 s a part).
             self._rdb = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)

@@ -32,6 +32,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from railfbg.alerts.db import open_durable
+
 STATUSES = ("inspected", "confirmed_defect", "false_alarm", "known_feature", "repaired")
 KNOWN_STATUSES = ("false_alarm", "known_feature")
 """Marks that say a site is a known feature (the map learns it; the Sites page shows it there)."""
@@ -104,13 +106,9 @@ class LabelStore:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         try:
-            self._db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
-            self._db.execute("PRAGMA busy_timeout=5000")
             # Same durability as the alerts: a label someone walked the track for must not be
             # lost to a power cut. WAL is already the file's mode when the collector made it.
-            self._db.execute("PRAGMA journal_mode=WAL")
-            self._db.execute("PRAGMA synchronous=FULL")
-            self._db.executescript(_SCHEMA)
+            self._db = open_durable(self.path, _SCHEMA)
         except sqlite3.Error as exc:
             raise OSError(f"label table in {self.path}: {exc}") from None
         self._lock = threading.Lock()

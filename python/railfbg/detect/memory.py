@@ -28,7 +28,7 @@ import numpy.typing as npt
 
 from railfbg.detect.align import IDENTITY, Alignment, align
 from railfbg.detect.candidates import Candidate
-from railfbg.detect.classes import Decision
+from railfbg.detect.classes import CLASSES, Decision
 from railfbg.detect.config import FeatureConfig
 from railfbg.detect.events import Event
 from railfbg.detect.trackmap import Observation, Site, TrackMap, peaks_of
@@ -45,7 +45,6 @@ SHADOW_M = 3.0
 """No vigilance this close (m) to a benign site: a feature also shakes the axle box when the
 bogie's other wheelset hits it, a wheelbase (1.5-2 m on freight bogies) from where this wheel
 is, and odometry errs by about a metre between runs."""
-RANK = {"none": 0, "crack": 1, "break": 2}
 
 
 def trusted(site: Site) -> bool:
@@ -92,8 +91,7 @@ class RunMemory:
         self._defer = defer
         self._held: list[Event] = []
         self._by_start: dict[int, int] = {}
-        self._alarms: list[tuple[float, str]] = []  # odometer m, kind
-        self._alarm_candidates: list[int] = []  # the candidate of each alarm (set_aside)
+        self._alarms: list[tuple[float, str, int]] = []  # odometer m, kind, candidate
         self._span: list[float] = []
         self._changes: list[Event] = []  # change events of candidates the network called none
         self._decision = decision if decision is not None and decision.vigilant else None
@@ -118,7 +116,7 @@ class RunMemory:
             return  # no odometry: nothing to place on the map
         if self._decision is not None and outputs is not None:
             kv, score = self._decision.final(outputs, vigilant=True)
-            if RANK[kv] > RANK[kind]:
+            if CLASSES.index(kv) > CLASSES.index(kind):  # none < crack < break
                 self._vigilant[c.start] = Event(
                     t, position_m, kv, score, c.amplitude, candidate=c.start
                 )
@@ -227,17 +225,14 @@ class RunMemory:
                 like = verdict == "like" or (site.marked_known and verdict != "change")
                 known = like and trusted(site)
             if not known:
-                self._alarms.append((e.position_m, e.kind))
-                self._alarm_candidates.append(e.candidate)
+                self._alarms.append((e.position_m, e.kind, e.candidate))
             out.append(dataclasses.replace(e, position_m=pos, known=known, change=change))
         return out
 
     def set_aside(self, candidate: int) -> None:
         """The caller did not report the alarm of ``candidate`` (the edge's two-rail pairing
         set it aside as a feature across both rails): its site is not made a defect site."""
-        keep = [i for i, c in enumerate(self._alarm_candidates) if c != candidate]
-        self._alarms = [self._alarms[i] for i in keep]
-        self._alarm_candidates = [self._alarm_candidates[i] for i in keep]
+        self._alarms = [a for a in self._alarms if a[2] != candidate]
 
     def finish(self, now: float | None = None, learn: bool = True) -> list[Event]:
         """End of the run: the map learns what the run saw (module doc). Returns the events
@@ -261,7 +256,7 @@ class RunMemory:
         if self._span:
             lo, hi = fix(min(self._span)), fix(max(self._span))
             span = (float(lo), float(hi))
-        alarms = [(float(fix(x)), k, self.rail) for x, k in self._alarms]
+        alarms = [(float(fix(x)), k, self.rail) for x, k, _ in self._alarms]
         self.record = (obs, span, alarms)
         if learn:
             self.map.observe(obs, span, alarms, time.time() if now is None else now, self.rail)

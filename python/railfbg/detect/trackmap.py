@@ -234,6 +234,11 @@ class Observation:
     """m/s at the candidate (NaN unknown)."""
 
 
+def same_rail(a: str, b: str) -> bool:
+    """Whether rails ``a`` and ``b`` may be the same ("" unknown matches either)."""
+    return not a or not b or a == b
+
+
 def _u(speed: float) -> float:
     """log10(speed / REF_SPEED), 0 where the speed is unknown or not positive."""
     return math.log10(speed / REF_SPEED) if math.isfinite(speed) and speed > 0.1 else 0.0
@@ -402,7 +407,7 @@ class TrackMap:
         best: Site | None = None
         for s in self.sites:
             d = abs(s.chainage_m - position_m)
-            if d > tol or (rail and s.rail and s.rail != rail) or (benign and s.is_defect):
+            if d > tol or not same_rail(rail, s.rail) or (benign and s.is_defect):
                 continue
             if (
                 best is None
@@ -419,7 +424,7 @@ class TrackMap:
         out = [
             s.chainage_m
             for s in self.sites
-            if not (rail and s.rail and s.rail != rail)
+            if same_rail(rail, s.rail)
             and (s.source == "asset" or (s.runs_seen >= 1 and s.confidence >= 0.5))
         ]
         return np.array(sorted(out), dtype=np.float64)
@@ -525,7 +530,7 @@ class TrackMap:
             for rail in covered:
                 self._cover(lo, hi, rail)
             for s in self.sites:
-                on_rail = any(not (r and s.rail and s.rail != r) for r in covered)
+                on_rail = any(same_rail(r, s.rail) for r in covered)
                 if on_rail and lo - self.tolerance_m <= s.chainage_m <= hi + self.tolerance_m:
                     s.runs_passed += 1
         seen: set[int] = set()

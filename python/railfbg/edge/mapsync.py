@@ -30,7 +30,7 @@ import numpy as np
 
 from railfbg.alerts.fleetmap import REPLY_SCHEMA, map_from_dict, trackmap_key, version_key
 from railfbg.alerts.signing import verify
-from railfbg.detect.trackmap import Site, TrackMap, TrackMapError
+from railfbg.detect.trackmap import Site, TrackMap, TrackMapError, same_rail
 
 
 @dataclass(frozen=True)
@@ -68,10 +68,6 @@ def parse_reply(payload: bytes, fleet: str) -> FleetMap:
                     tuple(repaired))  # fmt: skip
 
 
-def _compatible(a: str, b: str) -> bool:
-    return not a or not b or a == b
-
-
 def merge(local: TrackMap, fleet: FleetMap) -> TrackMap:
     """The car's map after a fetch (module doc): a new map, neither input changed."""
     theirs = [copy.deepcopy(s) for s in fleet.map.sites]
@@ -83,7 +79,7 @@ def merge(local: TrackMap, fleet: FleetMap) -> TrackMap:
         lo, hi = np.searchsorted(pos, [s.chainage_m - tol, s.chainage_m + tol], side="left")
         near = [i for i in range(int(lo), int(hi) + 1)
                 if i < len(theirs) and abs(theirs[i].chainage_m - s.chainage_m) <= tol
-                and _compatible(theirs[i].rail, s.rail)]  # fmt: skip
+                and same_rail(theirs[i].rail, s.rail)]  # fmt: skip
         if not s.is_defect:
             if not near:
                 kept.append(copy.deepcopy(s))  # learned here, not at the wayside yet
