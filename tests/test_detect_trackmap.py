@@ -253,7 +253,9 @@ def test_a_signature_that_more_than_doubles_is_a_change() -> None:
     for seed in range(4):
         x, odo = line([(150.0, 1.0)], seed=seed)  # a quiet joint: a candidate, not called
         det.detect(x, FS, position=odo, track_map=tm)
-    x, odo = line([(150.0, 3.0)], seed=9)  # its peak three times higher: still not called
+    # Its peak five times higher (a signature of four runs allows about three): still not
+    # called by the network, but a change.
+    x, odo = line([(150.0, 5.0)], seed=9)
     events = det.detect(x, FS, position=odo, track_map=tm)
     assert [(e.kind, e.known, e.change) for e in events] == [("crack", False, True)]
     site = tm.near(150.0)
@@ -511,10 +513,10 @@ def test_a_new_impact_where_the_map_saw_nothing_is_judged_vigilantly() -> None:
     events = alarms(det.detect(x, FS, position=odo, track_map=TrackMap.from_dict(tm.to_dict())))
     assert [(e.kind, round(e.score, 6)) for e in events] == [("break", 0.3)]
     assert abs(events[0].position_m - 250.0) < 1.0
-    # The same impact beside the joint (a bogie's wheelbase away) is not: the default decides.
-    x3, odo3 = line([(150.0, 2.0), (152.5, 3.5)], seed=3)
+    # The same impact within 2 m of the joint is not: the default decides there.
+    x3, odo3 = line([(150.0, 2.0), (151.8, 3.5)], seed=3)
     events = det.detect(x3, FS, position=odo3, track_map=TrackMap.from_dict(tm.to_dict()))
-    assert len(at(events, 152.5)) == 0 and alarms(events) == []
+    assert len(at(events, 151.8)) == 0 and alarms(events) == []
     # A stream on the car judges it the same way, as it goes.
     s = det.stream(FS, track_map=TrackMap.from_dict(tm.to_dict()))
     got = []
@@ -533,3 +535,94 @@ def test_a_defect_site_is_judged_vigilantly_on_every_later_run() -> None:
     assert alarms(det.detect(x, FS, position=odo)) == []
     events = alarms(det.detect(x, FS, position=odo, track_map=tm))
     assert [(e.kind, e.known) for e in events] == [("break", False)]
+
+
+def test_a_defect_site_reports_even_what_the_network_calls_nothing() -> None:
+    det, tm = vigilant_detector(), TrackMap()
+    x, odo = line([(220.0, 60.0)], seed=0)
+    assert [e.kind for e in alarms(det.detect(x, FS, position=odo, track_map=tm))] == ["break"]
+    # The break struck so softly that even the vigilant point calls it nothing (p_break 0.01).
+    x, odo = line([(220.0, 0.6)], seed=1)
+    events = alarms(det.detect(x, FS, position=odo, track_map=tm))
+    assert [(e.kind, e.known, round(e.score, 6)) for e in events] == [("break", False, 0.01)]
+
+
+def test_a_site_that_appears_where_the_map_saw_nothing_is_never_trusted() -> None:
+    det, tm = vigilant_detector(), TrackMap()
+    for seed in (1, 2):  # two quiet runs over 250 m
+        x, odo = line([(150.0, 2.0)], seed=seed)
+        det.detect(x, FS, position=odo, track_map=tm)
+    # A small new impact the vigilant point lets pass (p_break 0.01): the map learns a site...
+    x, odo = line([(150.0, 2.0), (250.0, 0.6)], seed=3)
+    assert alarms(det.detect(x, FS, position=odo, track_map=tm)) == []
+    site = tm.near(250.0)
+    assert site is not None and site.source == "learned" and site.quiet_before == 2
+    # ...that it never trusts: seen on every run from then on, the same impact grown into the
+    # crack band is still judged vigilantly (a break, p 0.3), never known.
+    for seed in range(4, 9):
+        x, odo = line([(150.0, 2.0), (250.0, 0.6)], seed=seed)
+        det.detect(x, FS, position=odo, track_map=tm)
+    assert site.runs_seen == 6 and site.runs_passed == 8
+    x, odo = line([(150.0, 2.0), (250.0, 3.5)], seed=9)
+    events = alarms(det.detect(x, FS, position=odo, track_map=tm))
+    assert [(e.kind, round(e.score, 6)) for e in events] == [("break", 0.3)]
+    # The joint, there from the first run, is trusted: the same impact there is left to the
+    # default point, which lets it pass.
+    x, odo = line([(150.0, 3.5)], seed=10)
+    assert alarms(det.detect(x, FS, position=odo, track_map=tm)) == []
+
+
+def _site(runs: list[tuple[float, float]]) -> Site:
+    """A one-scale site seen at (speed m/s, log10 peak) on each run."""
+    s = Site(0.0)
+    for v, y in runs:
+        s.add(np.array([y]), v)
+    return s
+
+
+def test_the_spread_a_site_allows_is_wider_where_it_knows_less() -> None:
+    from railfbg.detect.trackmap import SLOPE_WEIGHT, SPREAD_PRIOR, SPREAD_PRIOR_WEIGHT
+
+    s = _site([(10.0, 0.0), (20.0, 0.3), (30.0, 0.5), (15.0, 0.2)])
+    # Closed form: residual variance of the 2-parameter fit with the prior worth k runs, times
+    # 1 + 1/n + (u - mean u)^2 / Sxx (the prediction variance of a regression).
+    u = np.log10(np.array([10.0, 20.0, 30.0, 15.0]) / 20.0)
+    y = np.array([0.0, 0.3, 0.5, 0.2])
+    _, b, rss = s._fit()
+    sxx = float(np.sum((u - u.mean()) ** 2)) + SLOPE_WEIGHT
+    var = (float(rss[0]) + SPREAD_PRIOR_WEIGHT * SPREAD_PRIOR**2) / (4 - 2 + SPREAD_PRIOR_WEIGHT)
+    for v in (20.0, 40.0, 8.0):
+        uv = np.log10(v / 20.0)
+        want = np.sqrt(var * (1 + 1 / 4 + (uv - u.mean()) ** 2 / sxx))
+        np.testing.assert_allclose(s.spread(v, predictive=True), [want], rtol=1e-12)
+    assert s.spread(40.0, predictive=True)[0] > s.spread(20.0, predictive=True)[0]
+    # The slope is the least-squares one shrunk towards the prior (weights in u^2 units).
+    assert abs(float(b[0]) - float(np.polyfit(u, y, 1)[0])) < 0.2
+
+
+def test_a_noisier_run_is_neither_a_change_nor_unlike() -> None:
+    # A site seen on 4 quiet runs: fine scale 0.1 g, coarse 3 g, at 20 m/s.
+    s = _site([])
+    for _ in range(4):
+        s.add(np.log10(np.array([0.1, 3.0])), 20.0)
+    s.runs_seen = 4
+    # A run with a noise sigma of 0.2 g at the fine scale: the peak there is the noise's.
+    peaks = np.log10(np.array([0.6, 3.0]))
+    assert s.compare(peaks, 20.0) == "change"  # six times the fine scale's peak, were it real
+    assert s.compare(peaks, 20.0, noise=np.log10(np.array([0.2, 0.01]))) == "like"
+    # Where the noise is low, the same growth is a change.
+    assert s.compare(peaks, 20.0, noise=np.log10(np.array([0.001, 0.01]))) == "change"
+
+
+def test_a_candidate_carries_the_noise_level_it_was_seen_in() -> None:
+    from railfbg.detect.candidates import CandidateConfig, CandidateStream
+
+    rng = np.random.default_rng(4)
+    sigma = np.array([0.02, 0.05, 0.1, 0.3])  # per scale, model units
+    d = rng.normal(0.0, 1.0, (20000, 4)) * sigma
+    d[12000:12006, 0] += 2.0  # one impact on the finest scale
+    stream = CandidateStream(4, FS, CandidateConfig())
+    out = [c for c in stream.process(d) + stream.flush() if hasattr(c, "end")]
+    hit = [c for c in out if abs(c.impact - 12000) < 10]
+    assert len(hit) == 1 and hit[0].noise is not None
+    np.testing.assert_allclose(hit[0].noise, sigma, rtol=0.25)

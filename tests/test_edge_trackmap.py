@@ -164,8 +164,10 @@ def test_a_joint_learned_on_run_1_raises_nothing_on_run_2_and_a_break_is_reporte
     assert rep.track_map["known"] == 1 and rep.sides["left"]["known"] == 1
     assert TrackMap.load(path).runs == 2
 
-    # Run 3: a break right at the joint is not like the joint: reported, the joint beside it.
-    run3 = burst_capture(tmp_path / "r3.rfbg", 1.0, [(2, 0.3, BREAK)])
+    # Run 3: a break right at the joint, ten times its size, is not like the joint: reported,
+    # the joint beside it. (One four times its size is, on a signature of two runs that
+    # differed by 1.7 times: railfbg.detect.trackmap.Site.compare.)
+    run3 = burst_capture(tmp_path / "r3.rfbg", 1.0, [(2, 0.3, 3 * BREAK)])
     rep = _run(tmp_path, run3, tc)
     assert _got(rep) == [("left", "break", 3)]
     near = rep.detections[0].alert.known_site_m

@@ -100,6 +100,9 @@ class Candidate:
     """Largest finest-scale detail over the span with its context (model units)."""
     early_features: FloatArray | None
     """Its :class:`EarlyCandidate`'s features (None: no finest-scale impact, no early look)."""
+    noise: FloatArray | None = None
+    """Per scale, the running noise level (sigma, model units) over its span: what noise alone
+    would have given there (a track map compares signatures above it)."""
 
 
 @dataclass(frozen=True)
@@ -228,7 +231,7 @@ class CandidateStream:
             raise RuntimeError("candidate closed before its early look")  # early <= hold
         early, self._early, self._first_hit = self._early, None, None
         ef = None if early is None else early.features
-        return Candidate(start, end, impact, feats, float(a[:, 0].max()), ef)
+        return Candidate(start, end, impact, feats, float(a[:, 0].max()), ef, _sigma(u, a))
 
     def _trim(self) -> None:
         # Keep what an open candidate (or the next one's context) may still need.
@@ -238,6 +241,19 @@ class CandidateStream:
             self._u = self._u[drop:]
             self._a = self._a[drop:]
             self._base += drop
+
+
+def _sigma(u: FloatArray, a: FloatArray) -> FloatArray:
+    """Per scale the median running noise level (model units) over a span, from its noise-unit
+    magnitudes ``u`` and magnitudes ``a`` (u = a / sigma; NaN where u is 0 throughout)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = np.where(u > 0, a / np.where(u > 0, u, 1.0), np.nan)
+    out = np.full(u.shape[1], np.nan)
+    for j in range(u.shape[1]):
+        col = s[:, j][np.isfinite(s[:, j])]
+        if col.size:
+            out[j] = float(np.median(col))
+    return out
 
 
 def event_features(

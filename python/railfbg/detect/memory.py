@@ -9,11 +9,13 @@ final alignment, and makes the site of every alarm a defect site. The map is rea
 written, until then: ``known`` always refers to the map as it was before the run.
 
 Vigilance: where the map has passed a place on at least :data:`VIGILANT_RUNS` runs and never
-seen a candidate there, and at a defect site, a candidate is judged at the model's vigilant
-operating point (railfbg.detect.classes) instead of its default one. Something new at a place
-the map knows to be quiet is far more likely a defect than the same impact met on a first run,
-where joints and frogs are what most impacts are; near a benign site the default point (and
-``known``) decides as before.
+seen a candidate there, a candidate is judged at the model's vigilant operating point
+(railfbg.detect.classes) instead of its default one. Something new at a place the map knows to
+be quiet is far more likely a defect than the same impact met on a first run, where joints and
+frogs are what most impacts are; near a benign site the default point (and ``known``) decides
+as before. At a defect site every candidate is the defect seen again: it is reported as at
+least the site's kind (a crack found once and struck more softly on the next run is still that
+crack), with the network's probability of that kind as its score.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from railfbg.detect.candidates import Candidate
 from railfbg.detect.classes import CLASSES, Decision
 from railfbg.detect.config import FeatureConfig
 from railfbg.detect.events import Event
-from railfbg.detect.trackmap import Observation, Site, TrackMap, peaks_of
+from railfbg.detect.trackmap import MIN_RUNS_FOR_CHANGE, Observation, Site, TrackMap, peaks_of
 
 FloatArray = npt.NDArray[np.float64]
 ALIGN_WINDOW = 400
@@ -41,19 +43,24 @@ ALIGN_REACH_M = 5.0
 alignment's offset range)."""
 VIGILANT_RUNS = 2
 """Runs that must have passed a place, seeing nothing there, before it is judged vigilantly."""
-SHADOW_M = 3.0
-"""No vigilance this close (m) to a benign site: a feature also shakes the axle box when the
-bogie's other wheelset hits it, a wheelbase (1.5-2 m on freight bogies) from where this wheel
-is, and odometry errs by about a metre between runs."""
+SHADOW_M = 2.0
+"""No vigilance this close (m) to a benign site: the map's matching radius
+(railfbg.detect.trackmap.TOLERANCE_M) and the aligned odometry's residual error (about half a
+metre). Whatever else shakes the axle box near a feature on every run (the bogie's other
+wheelset striking it a wheelbase away) is a site of its own once seen."""
 
 
 def trusted(site: Site) -> bool:
     """Whether a benign site is established enough to make an event known: marked known, an
-    asset, or learned and seen on at least half the runs that passed it."""
+    asset, or learned and seen on at least half the runs that passed it, and there from the
+    first runs (not a newcomer that appeared after :data:`VIGILANT_RUNS` quiet passes: a
+    defect the detector let pass when it appeared must never be learned away)."""
     if site.is_defect:
         return False
     if site.marked_known or site.source == "asset":
         return True
+    if site.quiet_before >= VIGILANT_RUNS:
+        return False
     return site.runs_seen >= 1 and site.runs_seen >= 0.5 * max(site.runs_passed, 1)
 
 
@@ -94,8 +101,9 @@ class RunMemory:
         self._alarms: list[tuple[float, str, int]] = []  # odometer m, kind, candidate
         self._span: list[float] = []
         self._changes: list[Event] = []  # change events of candidates the network called none
+        self._noise: list[FloatArray | None] = []  # log10 noise sigma per scale
         self._decision = decision if decision is not None and decision.vigilant else None
-        self._vigilant: dict[int, Event] = {}  # candidate -> its call at the vigilant point
+        self._outputs: dict[int, tuple[Event, FloatArray]] = {}  # candidate -> (seen, outputs)
         self.alignment: Alignment = IDENTITY
         self.record: tuple[
             list[Observation], tuple[float, float] | None, list[tuple[float, str, str]]
@@ -115,14 +123,13 @@ class RunMemory:
         if not math.isfinite(position_m):
             return  # no odometry: nothing to place on the map
         if self._decision is not None and outputs is not None:
-            kv, score = self._decision.final(outputs, vigilant=True)
-            if CLASSES.index(kv) > CLASSES.index(kind):  # none < crack < break
-                self._vigilant[c.start] = Event(
-                    t, position_m, kv, score, c.amplitude, candidate=c.start
-                )
+            e = Event(t, position_m, kind, 0.0, c.amplitude, candidate=c.start)
+            self._outputs[c.start] = (e, np.asarray(outputs, dtype=np.float64))
         self._by_start[c.start] = len(self._odo)
         self._odo.append(position_m)
         self._peaks.append(peaks_of(c.features, self._set, self._levels))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            self._noise.append(None if c.noise is None else np.log10(c.noise))
         self._kinds.append(kind)
         self._speeds.append(self._speed(t))
         if self._marks.size and self._anchors_on(position_m, kind):
@@ -136,7 +143,7 @@ class RunMemory:
                 site is not None
                 and trusted(site)
                 and site.runs_seen > 0
-                and site.compare(self._peaks[-1], self._speeds[-1]) == "change"
+                and site.compare(self._peaks[-1], self._speeds[-1], self._noise[-1]) == "change"
             ):
                 e = Event(t, position_m, "crack", 0.0, c.amplitude, candidate=c.start)
                 self._changes.append(e)
@@ -144,14 +151,23 @@ class RunMemory:
     def _anchors_on(self, position_m: float, kind: str) -> bool:
         """Whether the candidate just seen at odometer ``position_m``, called ``kind`` at the
         default point, may align the run: anything the detector let pass, and a defect call
-        only where its signature is like the benign site within :data:`ALIGN_REACH_M`. A
-        defect unlike the landmark beside it (a break 4 m past a joint) is no evidence that
-        the odometer is off, and must not be moved onto the joint."""
+        only where its signature is like the benign site within :data:`ALIGN_REACH_M`, known
+        from :data:`MIN_RUNS_FOR_CHANGE` runs or more (or an asset not passed yet: the register
+        says what is there). A defect unlike the landmark beside it
+        (a break 4 m past a joint) is no evidence that the odometer is off, and must not be
+        moved onto the joint."""
         if kind == "none":
             return True
         near = self.alignment.apply(position_m)
         site = self.map.near(float(near), self.rail, ALIGN_REACH_M, benign=True)
-        return site is not None and site.compare(self._peaks[-1], self._speeds[-1]) == "like"
+        if site is None or 0 < site.n < MIN_RUNS_FOR_CHANGE:
+            return False  # a signature of few runs is too loose to vouch for a defect call
+        return site.compare(*self._signature(-1)) == "like"  # no signature: the register's
+
+    def _signature(self, i: int) -> tuple[FloatArray, float, FloatArray | None]:
+        """Candidate ``i``'s log10 peaks, speed and log10 noise (the arguments of
+        :meth:`Site.compare`)."""
+        return self._peaks[i], self._speeds[i], self._noise[i]
 
     def _speed(self, t: float) -> float:
         """m/s over the half second before ``t`` (what the odometer knows by then)."""
@@ -165,32 +181,51 @@ class RunMemory:
         if math.isfinite(position_m):
             self._span.append(position_m)
 
-    def _vigilant_at(self, position_m: float, site: Site | None) -> bool:
-        """Whether a candidate at ``position_m`` (m, corrected) is judged vigilantly."""
-        if site is not None:
-            return site.is_defect
-        if self.map.near(position_m, self.rail, SHADOW_M) is not None:
+    def _vigilant_at(self, position_m: float) -> bool:
+        """Whether a candidate at ``position_m`` (m, corrected), at no defect site, is judged
+        at the vigilant point: the map has passed there on :data:`VIGILANT_RUNS` runs or more
+        and holds no trusted benign site near (:func:`trusted`: a site seen on fewer than half
+        the runs that passed it explains nothing, and may be a defect the detector let pass
+        when it first appeared)."""
+        if any(trusted(s) for s in self.map.within(position_m, self.rail, SHADOW_M)):
             return False
         return self.map.passes_at(position_m, self.rail) >= VIGILANT_RUNS
 
     def _with_vigilance(self, events: list[Event]) -> list[Event]:
-        """``events`` with the vigilant calls of their candidates where vigilance applies (a
-        crack called a break, a conclusion of "none" called a defect), and the vigilant calls
-        of candidates the default point let pass."""
-        if not self._vigilant:
+        """``events`` judged where the map says more than the default point (module doc): at
+        a defect site as at least its kind, at a vigilant place at the vigilant point; and the
+        candidates the default point let pass (no event) that either makes a defect."""
+        if not self._outputs or self._decision is None:
             return events
         out = []
         for e in events:
-            v = self._vigilant.pop(e.candidate, None) if e.stage == "final" else None
-            if v is not None and self._vigilant_at(self._place(e), self._site(e)):
-                e = dataclasses.replace(e, kind=v.kind, score=v.score)
-            out.append(e)
+            seen = self._outputs.pop(e.candidate, None) if e.stage == "final" else None
+            out.append(e if seen is None else self._judged(e, seen[1]))
         # What is left was called "none" by the default point and gave no event.
-        for v in self._vigilant.values():
-            if self._vigilant_at(self._place(v), self._site(v)):
-                out.append(v)
-        self._vigilant = {}
+        for e, y in self._outputs.values():
+            j = self._judged(e, y)
+            if j.kind != "none":
+                out.append(j)
+        self._outputs = {}
         return sorted(out, key=lambda e: e.t)
+
+    def _judged(self, e: Event, y: FloatArray) -> Event:
+        """Event ``e`` (the default point's call) with the map's say (module doc)."""
+        assert self._decision is not None
+        site = self._site(e)
+        if site is not None and trusted(site):
+            return e
+        kv, score = self._decision.final(y, vigilant=True)
+        if site is not None and site.is_defect:  # at least its kind
+            if CLASSES.index(kv) < CLASSES.index(site.kind):
+                p = self._decision.probabilities(y)
+                kv = site.kind
+                score = 0.0 if p is None else float(np.atleast_2d(p)[0, CLASSES.index(kv)])
+        elif not self._vigilant_at(self._place(e)):
+            return e
+        if CLASSES.index(kv) <= CLASSES.index(e.kind):  # none < crack < break
+            return e
+        return dataclasses.replace(e, kind=kv, score=score)
 
     def _place(self, e: Event) -> float:
         return float(self.alignment.apply(e.position_m))
@@ -218,7 +253,7 @@ class RunMemory:
             known = change = False
             site = self.map.near(pos, self.rail)
             if site is not None and not site.is_defect:
-                verdict = site.compare(self._peaks[i], self._speeds[i])
+                verdict = site.compare(*self._signature(i))
                 change = verdict == "change" and site.runs_seen > 0
                 # A person's mark outweighs an unlike signature (another speed, another car),
                 # never a change.

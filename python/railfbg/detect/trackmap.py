@@ -64,8 +64,14 @@ TOLERANCE_M = 1.5
 metre once the odometry is aligned, and a wider radius would let a defect beside a feature
 hide in the feature's site."""
 SPREAD_PRIOR = 0.25
-"""Prior spread (decades of log10 peak g) of a site's signature, worth one observation: a site
-seen once or twice at similar speeds would otherwise have a spread near zero."""
+"""Prior spread (decades of log10 peak g) of a site's signature from run to run (speed, load,
+sensor), worth :data:`SPREAD_PRIOR_WEIGHT` observations: a site seen once or twice at similar
+speeds would otherwise have a spread near zero."""
+SPREAD_PRIOR_WEIGHT = 2.0
+"""Observations the prior spread is worth."""
+NOISE_PEAK = 3.0
+"""The peak (in the run's noise sigmas per scale) that noise alone reaches over a candidate's
+span: a scale's peak below it says nothing of the site (see :meth:`Site.compare`)."""
 REF_SPEED = 20.0
 """Speed (m/s) a signature is quoted at (``Site.mean``)."""
 PRIOR_SLOPE = 0.8
@@ -123,6 +129,11 @@ class Site:
     marked_known: bool = False
     """Marked a known feature (or a false alarm) by a person: known even when its signature is
     unlike (another speed, another car), never when it changes."""
+    quiet_before: int = 0
+    """Runs that had passed a learned site's place, seeing nothing there, before its first
+    sighting: a site that appeared where the map had looked and found nothing is a newcomer
+    (railfbg.detect.memory never trusts it to explain anything: a feature does not appear
+    overnight, a defect does)."""
 
     @property
     def is_defect(self) -> bool:
@@ -159,12 +170,26 @@ class Site:
         """Per scale log10 peak |detail| (g) expected at :data:`REF_SPEED` (empty: none)."""
         return [] if self.n == 0 else self._fit()[0].tolist()
 
-    def spread(self) -> FloatArray:
+    def spread(self, speed: float = float("nan"), predictive: bool = False) -> FloatArray:
         """Per scale spread (decades) of the signature about its fit, with
-        :data:`SPREAD_PRIOR` as one pseudo-observation."""
+        :data:`SPREAD_PRIOR` worth :data:`SPREAD_PRIOR_WEIGHT` observations: how far a like
+        candidate may lie (strict: a candidate that is not like its site is not known).
+        ``predictive``: the spread a cautious judge gives the next candidate's log10 peak at
+        ``speed`` (m/s; NaN: the reference speed): the residual spread of the runs seen (2
+        parameters fitted) with the prior worth :data:`SPREAD_PRIOR_WEIGHT` observations,
+        widened by the fit's own uncertainty there (few runs, or a speed far from those
+        seen, make it wider)."""
         if self.n == 0:
             return np.full(len(self.sy), SPREAD_PRIOR)
-        return np.asarray(np.sqrt((self._fit()[2] + SPREAD_PRIOR**2) / (self.n + 1)))
+        n, rss = self.n, self._fit()[2]
+        k = SPREAD_PRIOR_WEIGHT
+        if not predictive:
+            return np.asarray(np.sqrt((rss + k * SPREAD_PRIOR**2) / (n + k)))
+        var = (rss + k * SPREAD_PRIOR**2) / (max(n - 2, 0) + k)
+        ubar = self.su / n
+        sxx = max(self.suu - n * ubar**2, 0.0) + SLOPE_WEIGHT
+        lever = 1.0 + 1.0 / n + (_u(speed) - ubar) ** 2 / sxx
+        return np.asarray(np.sqrt(var * lever))
 
     def expected(self, speed: float) -> FloatArray:
         """Per scale log10 peak expected at ``speed`` (m/s; NaN: the reference speed)."""
@@ -184,20 +209,32 @@ class Site:
         self.suy = (np.asarray(self.suy) + u * peaks).tolist()
         self.syy = (np.asarray(self.syy) + peaks**2).tolist()
 
-    def compare(self, peaks: FloatArray, speed: float = float("nan")) -> str:
+    def compare(
+        self,
+        peaks: FloatArray,
+        speed: float = float("nan"),
+        noise: FloatArray | None = None,
+    ) -> str:
         """The verdict on a candidate's log10 peaks (seen at ``speed`` m/s) against this site:
         "change" (some scale's peak more than :data:`CHANGE_FACTOR` times above the expected
         plus one spread, on a signature of :data:`MIN_RUNS_FOR_CHANGE` runs or more), "like"
         (every scale within :data:`LIKE_SIGMAS` spreads of the expected) or "unlike". A site
-        with no signature yet (an asset never passed) is like anything."""
+        with no signature yet (an asset never passed) is like anything. ``noise``: the run's
+        log10 noise sigma (g) per scale at the candidate, if known: what is expected at a scale
+        is then at least the peak noise alone reaches there (:data:`NOISE_PEAK`), so a noisier
+        run than the site's history neither makes a change nor an unlike signature."""
         if self.n == 0 or len(self.sy) != peaks.size:
             return "like"
         want = self.expected(speed)
-        spread = self.spread()
-        grown = np.any(peaks - (want + spread) > math.log10(CHANGE_FACTOR))
+        if noise is not None and noise.size == peaks.size:
+            want = np.log10(10.0**want + NOISE_PEAK * 10.0**noise)
+        wide = self.spread(speed, predictive=True)
+        grown = np.any(peaks - (want + wide) > math.log10(CHANGE_FACTOR))
         if grown and self.runs_seen >= MIN_RUNS_FOR_CHANGE:
             return "change"
-        band = LIKE_SIGMAS * spread
+        # What the map does not know of a site widens the band only up to the prior's: a
+        # signature from two runs does not excuse a break four times its size.
+        band = LIKE_SIGMAS * np.minimum(wide, SPREAD_PRIOR)
         return "like" if bool(np.all(np.abs(peaks - want) <= band)) else "unlike"
 
     def to_dict(self) -> dict[str, Any]:
@@ -393,6 +430,18 @@ class TrackMap:
 
     # -- queries and marks -----------------------------------------------------------------
 
+    def within(
+        self, position_m: float, rail: str = "", tolerance_m: float | None = None
+    ) -> list[Site]:
+        """The sites on ``rail`` (either side unknown matches any) within the tolerance (m,
+        default the map's) of ``position_m``."""
+        tol = self.tolerance_m if tolerance_m is None else tolerance_m
+        return [
+            s
+            for s in self.sites
+            if abs(s.chainage_m - position_m) <= tol and same_rail(rail, s.rail)
+        ]
+
     def near(
         self,
         position_m: float,
@@ -403,12 +452,11 @@ class TrackMap:
         """The nearest site on ``rail`` (either side unknown matches any) within the tolerance
         of ``position_m``, or None. A defect site wins over a benign one in reach: what is near
         a defect is judged by the defect. ``benign``: the nearest benign site, defects aside."""
-        tol = self.tolerance_m if tolerance_m is None else tolerance_m
         best: Site | None = None
-        for s in self.sites:
-            d = abs(s.chainage_m - position_m)
-            if d > tol or not same_rail(rail, s.rail) or (benign and s.is_defect):
+        for s in self.within(position_m, rail, tolerance_m):
+            if benign and s.is_defect:
                 continue
+            d = abs(s.chainage_m - position_m)
             if (
                 best is None
                 or (s.is_defect and not best.is_defect)
@@ -541,6 +589,7 @@ class TrackMap:
                 s = Site(float(o.position_m), o.rail, "feature", "learned")
                 # Every run the coverage counts here passed it, seeing nothing (and this one).
                 s.runs_passed = max(1, self.passes_at(s.chainage_m, o.rail))
+                s.quiet_before = s.runs_passed - 1
                 self._insert(s)
                 created.add(id(s))
             else:
