@@ -626,3 +626,33 @@ def test_a_candidate_carries_the_noise_level_it_was_seen_in() -> None:
     hit = [c for c in out if abs(c.impact - 12000) < 10]
     assert len(hit) == 1 and hit[0].noise is not None
     np.testing.assert_allclose(hit[0].noise, sigma, rtol=0.25)
+
+
+def test_a_wheel_flat_is_not_called_where_the_map_saw_nothing() -> None:
+    det, tm = vigilant_detector(), TrackMap()
+    for seed in (1, 2):  # two quiet runs
+        x, odo = line([(50.0, 2.0)], seed=seed)
+        det.detect(x, FS, position=odo, track_map=tm)
+    # A flat on a wheel of 2.9 m circumference: a strike in the crack band every turn, from
+    # 200 m; and one lone strike of the same size at 120 m.
+    flat = [(200.0 + 2.9 * k, 3.5) for k in range(6)]
+    x, odo = line([(50.0, 2.0), (120.0, 3.5), *flat], seed=3)
+    for got in (
+        det.detect(x, FS, position=odo, track_map=TrackMap.from_dict(tm.to_dict())),
+        _streamed(det, x, odo, TrackMap.from_dict(tm.to_dict())),
+    ):
+        assert [(round(e.position_m), e.kind) for e in alarms(got)] == [(120, "break")]
+    # Two strikes are not yet a series: each could be a defect.
+    x, odo = line([(200.0, 3.5), (202.9, 3.5)], seed=4)
+    got = det.detect(x, FS, position=odo, track_map=TrackMap.from_dict(tm.to_dict()))
+    assert [round(e.position_m, 1) for e in alarms(got)] == [200.0, 202.9]
+
+
+def _streamed(
+    det: Detector, x: npt.NDArray[np.float64], odo: npt.NDArray[np.float64], tm: TrackMap
+) -> list[Event]:
+    s = det.stream(FS, track_map=tm)
+    got = []
+    for k in range(0, x.size, 997):
+        got += s.process(x[k : k + 997], position=odo[k : k + 997])
+    return got + s.flush()

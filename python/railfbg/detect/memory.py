@@ -16,6 +16,11 @@ frogs are what most impacts are; near a benign site the default point (and ``kno
 as before. At a defect site every candidate is the defect seen again: it is reported as at
 least the site's kind (a crack found once and struck more softly on the next run is still that
 crack), with the network's probability of that kind as its score.
+
+Wheel flats: a flat strikes the rail once a wheel turn wherever the car is, so the map cannot
+learn it and every strike lands where it has seen nothing. A vigilant call is therefore
+decided only once the run is :data:`FLAT_REACH_M` past it, and set aside (the default point's
+call stands) when the run saw three or more candidates one turn apart with it.
 """
 
 from __future__ import annotations
@@ -48,6 +53,16 @@ SHADOW_M = 2.0
 (railfbg.detect.trackmap.TOLERANCE_M) and the aligned odometry's residual error (about half a
 metre). Whatever else shakes the axle box near a feature on every run (the bogie's other
 wheelset striking it a wheelbase away) is a site of its own once seen."""
+
+
+WHEEL_TURN_M = (2.2, 3.6)
+"""A wheel's circumference (m): freight and passenger wheels of 0.7-1.15 m diameter."""
+FLAT_TOLERANCE_M = 0.15
+"""How far (m) from a whole turn a wheel flat's strikes may lie (the flat's length, a sample's
+travel, the odometer's scale error over two turns)."""
+FLAT_REACH_M = 2 * WHEEL_TURN_M[1] + FLAT_TOLERANCE_M
+"""How far (m) past a vigilant call the run must be before it is decided: two turns of the
+largest wheel, so that the strikes after it are seen."""
 
 
 def trusted(site: Site) -> bool:
@@ -104,6 +119,7 @@ class RunMemory:
         self._noise: list[FloatArray | None] = []  # log10 noise sigma per scale
         self._decision = decision if decision is not None and decision.vigilant else None
         self._outputs: dict[int, tuple[Event, FloatArray]] = {}  # candidate -> (seen, outputs)
+        self._pending: list[tuple[Event, Event]] = []  # (default call, vigilant call) waiting
         self.alignment: Alignment = IDENTITY
         self.record: tuple[
             list[Observation], tuple[float, float] | None, list[tuple[float, str, str]]
@@ -191,30 +207,65 @@ class RunMemory:
             return False
         return self.map.passes_at(position_m, self.rail) >= VIGILANT_RUNS
 
-    def _with_vigilance(self, events: list[Event]) -> list[Event]:
+    def _with_vigilance(self, events: list[Event], final: bool = False) -> list[Event]:
         """``events`` judged where the map says more than the default point (module doc): at
         a defect site as at least its kind, at a vigilant place at the vigilant point; and the
-        candidates the default point let pass (no event) that either makes a defect."""
-        if not self._outputs or self._decision is None:
-            return events
-        out = []
-        for e in events:
-            seen = self._outputs.pop(e.candidate, None) if e.stage == "final" else None
-            out.append(e if seen is None else self._judged(e, seen[1]))
-        # What is left was called "none" by the default point and gave no event.
-        for e, y in self._outputs.values():
-            j = self._judged(e, y)
-            if j.kind != "none":
-                out.append(j)
-        self._outputs = {}
+        candidates the default point let pass (no event) that either makes a defect. A
+        vigilant call waits until the run is :data:`FLAT_REACH_M` past it (or ``final``): a
+        series of impacts one wheel turn apart is a wheel flat, not the rail."""
+        out: list[Event] = []
+        if self._outputs and self._decision is not None:
+            for e in events:
+                seen = self._outputs.pop(e.candidate, None) if e.stage == "final" else None
+                self._sort(e, None if seen is None else seen[1], out, True)
+            # What is left was called "none" by the default point and gave no event.
+            for e, y in self._outputs.values():
+                self._sort(e, y, out, False)
+            self._outputs = {}
+        else:
+            out = list(events)
+        reach = max(self._span) if self._span else -math.inf
+        keep = []
+        for default, called in self._pending:
+            if not final and reach - called.position_m < FLAT_REACH_M:
+                keep.append((default, called))
+            elif not self._flat_series(called.position_m):
+                out.append(called)
+            elif default.kind != "none":
+                out.append(default)
+        self._pending = keep
         return sorted(out, key=lambda e: e.t)
 
-    def _judged(self, e: Event, y: FloatArray) -> Event:
-        """Event ``e`` (the default point's call) with the map's say (module doc)."""
+    def _sort(self, e: Event, y: FloatArray | None, out: list[Event], given: bool) -> None:
+        """Event ``e`` (``given`` by the back end, else a candidate it let pass) to ``out`` as
+        the map judges it, or to the vigilant calls waiting."""
+        j, vigilant = (e, False) if y is None else self._judged(e, y)
+        if vigilant:
+            self._pending.append((e, j))
+        elif given or j.kind != "none":
+            out.append(j)
+
+    def _flat_series(self, position_m: float) -> bool:
+        """Whether the candidate at odometer ``position_m`` (m) is one of three or more this
+        run saw one wheel turn apart (:data:`WHEEL_TURN_M`, within :data:`FLAT_TOLERANCE_M`):
+        a wheel flat strikes the rail once a turn wherever the car is, a rail defect once."""
+        x = np.asarray(self._odo)
+        d = x - position_m
+        lo, hi = WHEEL_TURN_M
+        for step in d[(np.abs(d) >= lo) & (np.abs(d) <= hi)]:
+            ahead = np.abs(d - 2 * step) <= FLAT_TOLERANCE_M
+            behind = np.abs(d + step) <= FLAT_TOLERANCE_M
+            if ahead.any() or behind.any():
+                return True
+        return False
+
+    def _judged(self, e: Event, y: FloatArray) -> tuple[Event, bool]:
+        """Event ``e`` (the default point's call) with the map's say (module doc), and whether
+        the say is the vigilant point's."""
         assert self._decision is not None
         site = self._site(e)
         if site is not None and trusted(site):
-            return e
+            return e, False
         kv, score = self._decision.final(y, vigilant=True)
         if site is not None and site.is_defect:  # at least its kind
             if CLASSES.index(kv) < CLASSES.index(site.kind):
@@ -222,10 +273,10 @@ class RunMemory:
                 kv = site.kind
                 score = 0.0 if p is None else float(np.atleast_2d(p)[0, CLASSES.index(kv)])
         elif not self._vigilant_at(self._place(e)):
-            return e
+            return e, False
         if CLASSES.index(kv) <= CLASSES.index(e.kind):  # none < crack < break
-            return e
-        return dataclasses.replace(e, kind=kv, score=score)
+            return e, False
+        return dataclasses.replace(e, kind=kv, score=score), site is None or not site.is_defect
 
     def _place(self, e: Event) -> float:
         return float(self.alignment.apply(e.position_m))
@@ -233,7 +284,7 @@ class RunMemory:
     def _site(self, e: Event) -> Site | None:
         return self.map.near(self._place(e), self.rail)
 
-    def annotate(self, events: list[Event]) -> list[Event]:
+    def annotate(self, events: list[Event], final: bool = False) -> list[Event]:
         """The events with corrected positions and ``known`` / ``change`` (module doc), the
         vigilant calls, and the change events of candidates the network called "none" (kind
         "crack", score 0)."""
@@ -244,7 +295,7 @@ class RunMemory:
             self._held += events
             return []
         out = []
-        for e in self._with_vigilance(events):
+        for e in self._with_vigilance(events, final):
             pos = self._place(e)
             i = self._by_start.get(e.candidate)
             if e.stage != "final" or e.kind == "none" or i is None:
@@ -281,7 +332,9 @@ class RunMemory:
         held: list[Event] = []
         if self._defer:
             self._defer, events, self._held = False, self._held, []
-            held = self.annotate(events)
+            held = self.annotate(events, final=True)
+        elif self._pending:
+            held = self.annotate([], final=True)
         fix = self.alignment.apply
         obs = [
             Observation(float(fix(x)), p, k, self.rail, v)
