@@ -83,8 +83,8 @@ at speeds 10-30 m/s): a site seen at one speed keeps the prior slope."""
 MIN_RUNS_FOR_CHANGE = 3
 """A change needs a signature from at least this many runs (fewer say too little)."""
 LIKE_SIGMAS = 3.0
-"""A candidate's signature is like its site's when every scale's log10 peak lies within this
-many spreads of the site's fit at the candidate's speed."""
+"""A candidate's signature is like its site's when no scale's log10 peak lies more than this
+many spreads above the site's fit at the candidate's speed."""
 CHANGE_FACTOR = 2.0
 """A known site's peak that grows by more than this factor beyond one spread above its fit is a
 change (checked before the like band: a site with a wide spread calls a change sooner)."""
@@ -218,7 +218,7 @@ class Site:
         """The verdict on a candidate's log10 peaks (seen at ``speed`` m/s) against this site:
         "change" (some scale's peak more than :data:`CHANGE_FACTOR` times above the expected
         plus one spread, on a signature of :data:`MIN_RUNS_FOR_CHANGE` runs or more), "like"
-        (every scale within :data:`LIKE_SIGMAS` spreads of the expected) or "unlike". A site
+        (no scale more than :data:`LIKE_SIGMAS` spreads above the expected) or "unlike". A site
         with no signature yet (an asset never passed) is like anything. ``noise``: the run's
         log10 noise sigma (g) per scale at the candidate, if known: what is expected at a scale
         is then at least the peak noise alone reaches there (:data:`NOISE_PEAK`), so a noisier
@@ -235,7 +235,10 @@ class Site:
         # What the map does not know of a site widens the band only up to the prior's: a
         # signature from two runs does not excuse a break four times its size.
         band = LIKE_SIGMAS * np.minimum(wide, SPREAD_PRIOR)
-        return "like" if bool(np.all(np.abs(peaks - want) <= band)) else "unlike"
+        # Weaker than the site's signature is like it: a frog passed faster than ever before
+        # rings less than the fit's extrapolation says, and what is weaker than the feature
+        # there is not a danger the map could tell apart from it.
+        return "like" if bool(np.all(peaks - want <= band)) else "unlike"
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
