@@ -662,9 +662,9 @@ def test_weaker_than_its_site_is_like_it_stronger_is_not() -> None:
     # A frog seen on 4 runs at 10-20 m/s, its peak rising with speed; passed at 30 m/s it rings
     # less than the fit's extrapolation: still the frog. Three spreads above it is not.
     s = _site([(10.0, 0.0), (14.0, 0.2), (17.0, 0.35), (20.0, 0.5)])
-    s.runs_seen = 4
+    s.runs_seen = 2  # (too few runs for a change: the like band alone decides)
     want = float(s.expected(30.0)[0])
     assert s.compare(np.array([want - 1.0]), 30.0) == "like"
     above = float(3.0 * min(s.spread(30.0, predictive=True)[0], 0.25))
     assert s.compare(np.array([want + above - 0.01]), 30.0) == "like"
-    assert s.compare(np.array([want + above + 0.01]), 30.0) != "like"
+    assert s.compare(np.array([want + above + 0.01]), 30.0) == "unlike"
