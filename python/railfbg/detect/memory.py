@@ -79,6 +79,21 @@ def trusted(site: Site) -> bool:
     return site.runs_seen >= 1 and site.runs_seen >= 0.5 * max(site.runs_passed, 1)
 
 
+def _flat_series(position_m: float, seen: FloatArray) -> bool:
+    """Whether the candidate at odometer ``position_m`` (m) is one of three or more of a run's
+    candidates (odometer m ``seen``) one wheel turn apart (:data:`WHEEL_TURN_M`, within
+    :data:`FLAT_TOLERANCE_M`): a wheel flat strikes the rail once a turn wherever the car is,
+    a rail defect once."""
+    d = seen - position_m
+    lo, hi = WHEEL_TURN_M
+    for step in d[(np.abs(d) >= lo) & (np.abs(d) <= hi)]:
+        ahead = np.abs(d - 2 * step) <= FLAT_TOLERANCE_M
+        behind = np.abs(d + step) <= FLAT_TOLERANCE_M
+        if ahead.any() or behind.any():
+            return True
+    return False
+
+
 class RunMemory:
     """See the module doc. ``rail`` is the rail this detector's sensor sits over ("" unknown);
     ``odometer(t)`` the run's odometer (m) at stream time t (s), for the speed at a candidate
@@ -114,7 +129,7 @@ class RunMemory:
         self._held: list[Event] = []
         self._by_start: dict[int, int] = {}
         self._alarms: list[tuple[float, str, int]] = []  # odometer m, kind, candidate
-        self._span: list[float] = []
+        self._span = (math.inf, -math.inf)  # odometer m: the lowest and highest reached
         self._changes: list[Event] = []  # change events of candidates the network called none
         self._noise: list[FloatArray | None] = []  # log10 noise sigma per scale
         self._decision = decision if decision is not None and decision.vigilant else None
@@ -195,7 +210,7 @@ class RunMemory:
     def span(self, position_m: float) -> None:
         """An odometer position (m) the run reached (the block ends)."""
         if math.isfinite(position_m):
-            self._span.append(position_m)
+            self._span = (min(self._span[0], position_m), max(self._span[1], position_m))
 
     def _vigilant_at(self, position_m: float) -> bool:
         """Whether a candidate at ``position_m`` (m, corrected), at no defect site, is judged
@@ -224,12 +239,13 @@ class RunMemory:
             self._outputs = {}
         else:
             out = list(events)
-        reach = max(self._span) if self._span else -math.inf
+        reach = self._span[1]
         keep = []
+        odo = np.asarray(self._odo) if self._pending else np.zeros(0)
         for default, called in self._pending:
             if not final and reach - called.position_m < FLAT_REACH_M:
                 keep.append((default, called))
-            elif not self._flat_series(called.position_m):
+            elif not _flat_series(called.position_m, odo):
                 out.append(called)
             elif default.kind != "none":
                 out.append(default)
@@ -244,20 +260,6 @@ class RunMemory:
             self._pending.append((e, j))
         elif given or j.kind != "none":
             out.append(j)
-
-    def _flat_series(self, position_m: float) -> bool:
-        """Whether the candidate at odometer ``position_m`` (m) is one of three or more this
-        run saw one wheel turn apart (:data:`WHEEL_TURN_M`, within :data:`FLAT_TOLERANCE_M`):
-        a wheel flat strikes the rail once a turn wherever the car is, a rail defect once."""
-        x = np.asarray(self._odo)
-        d = x - position_m
-        lo, hi = WHEEL_TURN_M
-        for step in d[(np.abs(d) >= lo) & (np.abs(d) <= hi)]:
-            ahead = np.abs(d - 2 * step) <= FLAT_TOLERANCE_M
-            behind = np.abs(d + step) <= FLAT_TOLERANCE_M
-            if ahead.any() or behind.any():
-                return True
-        return False
 
     def _judged(self, e: Event, y: FloatArray) -> tuple[Event, bool]:
         """Event ``e`` (the default point's call) with the map's say (module doc), and whether
@@ -341,8 +343,8 @@ class RunMemory:
             for x, p, k, v in zip(self._odo, self._peaks, self._kinds, self._speeds, strict=True)
         ]
         span = None
-        if self._span:
-            lo, hi = fix(min(self._span)), fix(max(self._span))
+        if self._span[0] <= self._span[1]:
+            lo, hi = fix(self._span[0]), fix(self._span[1])
             span = (float(lo), float(hi))
         alarms = [(float(fix(x)), k, self.rail) for x, k, _ in self._alarms]
         self.record = (obs, span, alarms)
