@@ -668,3 +668,40 @@ def test_weaker_than_its_site_is_like_it_stronger_is_not() -> None:
     above = float(3.0 * min(s.spread(30.0, predictive=True)[0], 0.25))
     assert s.compare(np.array([want + above - 0.01]), 30.0) == "like"
     assert s.compare(np.array([want + above + 0.01]), 30.0) == "unlike"
+
+
+def test_lookups_match_a_scan_of_every_site_as_the_map_changes() -> None:
+    rng = np.random.default_rng(7)
+    tm = TrackMap(
+        Site(float(x), str(rng.choice(["left", "right", ""]))) for x in rng.uniform(0, 500, 300)
+    )
+
+    def scan(x: float, rail: str, tol: float) -> set[int]:
+        return {
+            id(s)
+            for s in tm.sites
+            if abs(s.chainage_m - x) <= tol and (not rail or not s.rail or s.rail == rail)
+        }
+
+    def check() -> None:
+        for x in rng.uniform(-5, 505, 200):
+            for rail in ("left", ""):
+                assert {id(s) for s in tm.within(float(x), rail, 2.0)} == scan(float(x), rail, 2.0)
+
+    check()
+    # A run moves learned sites (their place is the mean of their sightings) and adds some.
+    obs = [
+        Observation(float(s.chainage_m + 0.9), np.zeros(4), "none", s.rail) for s in tm.sites[::3]
+    ]
+    obs += [Observation(float(x), np.zeros(4), "none", "left") for x in rng.uniform(0, 500, 40)]
+    tm.observe(obs, (0.0, 500.0), rails=("left", "right"))
+    check()
+    tm.mark_repaired(tm.sites[5].chainage_m)  # (no defect there: nothing changes)
+    tm.observe([], (0.0, 500.0), alarms=[(250.0, "break", "left")], rails="left")
+    assert tm.mark_repaired(250.0, "left") is not None  # removed
+    check()
+    tm.sites.append(Site(123.4, "left"))  # callers append to the list
+    check()
+    tm.sites = tm.sites[::2]  # or replace it (the car's merge of the fleet's map)
+    check()
+    assert tm.passes_at(100.0, "left") == 2 and tm.passes_at(100.0, "right") == 1

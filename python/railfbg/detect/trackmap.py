@@ -307,6 +307,9 @@ class TrackMap:
         self.coverage: dict[str, list[tuple[float, float, int]]] = {}
         """Per rail ("" unknown), the (from m, to m, runs) stretches of the line the runs over
         that rail have passed, sorted, disjoint."""
+        self._edits = 0  # changes made through the methods (the lookup index's key)
+        self._index_of: tuple[tuple[int, int, int], FloatArray, list[Site]] | None = None
+        self._cover_of: dict[str, tuple[tuple[int, int, int], FloatArray]] = {}
 
     def __len__(self) -> int:
         return len(self.sites)
@@ -437,13 +440,22 @@ class TrackMap:
         self, position_m: float, rail: str = "", tolerance_m: float | None = None
     ) -> list[Site]:
         """The sites on ``rail`` (either side unknown matches any) within the tolerance (m,
-        default the map's) of ``position_m``."""
+        default the map's) of ``position_m``, nearest chainage order aside. A bisection of the
+        sites sorted by chainage (kept while ``sites`` is the same list of the same length and
+        the map's methods changed nothing): a lookup costs log(sites), not a scan."""
         tol = self.tolerance_m if tolerance_m is None else tolerance_m
-        return [
-            s
-            for s in self.sites
-            if abs(s.chainage_m - position_m) <= tol and same_rail(rail, s.rail)
-        ]
+        x, order = self._index()
+        lo = int(np.searchsorted(x, position_m - tol, side="left"))
+        hi = int(np.searchsorted(x, position_m + tol, side="right"))
+        return [s for s in order[lo:hi] if same_rail(rail, s.rail)]
+
+    def _index(self) -> tuple[FloatArray, list[Site]]:
+        key = (id(self.sites), len(self.sites), self._edits)
+        if self._index_of is None or self._index_of[0] != key:
+            order = sorted(self.sites, key=lambda s: s.chainage_m)
+            x = np.array([s.chainage_m for s in order], dtype=np.float64)
+            self._index_of = (key, x, order)
+        return self._index_of[1], self._index_of[2]
 
     def near(
         self,
@@ -491,6 +503,7 @@ class TrackMap:
         if s.is_defect:
             s.kind, s.source, s.was = s.was or kind, "learned", ""
         s.marked_known = True
+        self._edits += 1
         return s
 
     def mark_repaired(self, position_m: float, rail: str = "") -> Site | None:
@@ -506,6 +519,7 @@ class TrackMap:
             s.runs_seen = s.runs_passed = 0
         else:
             self.sites.remove(s)
+        self._edits += 1
         return s
 
     def defects(self) -> list[Site]:
@@ -519,7 +533,12 @@ class TrackMap:
         stretches = self.coverage.get(rail)
         if not stretches:
             return np.zeros(x.size, dtype=np.int64)
-        c = np.array(stretches, dtype=np.float64)
+        key = (id(stretches), len(stretches), self._edits)
+        cached = self._cover_of.get(rail)
+        if cached is None or cached[0] != key:
+            cached = (key, np.array(stretches, dtype=np.float64))
+            self._cover_of[rail] = cached
+        c = cached[1]
         i = np.searchsorted(c[:, 0], x, side="right") - 1
         inside = (i >= 0) & (x <= c[np.maximum(i, 0), 1])
         return np.where(inside, c[np.maximum(i, 0), 2], 0).astype(np.int64)
@@ -617,11 +636,13 @@ class TrackMap:
             elif kind == "break":
                 hit.kind = "break"  # a crack that became a break stays a break
         self.sites.sort(key=lambda x: x.chainage_m)
+        self._edits += 1
         self._bound()
 
     def _insert(self, s: Site) -> None:
         self.sites.append(s)
         self.sites.sort(key=lambda x: x.chainage_m)
+        self._edits += 1
 
     def _bound(self) -> None:
         extra = len(self.sites) - self.max_sites
@@ -632,6 +653,7 @@ class TrackMap:
         benign.sort(key=lambda s: (s.source == "asset", s.runs_seen, s.last_run))
         drop = {id(s) for s in benign[:extra]}
         self.sites = [s for s in self.sites if id(s) not in drop]
+        self._edits += 1
 
 
 def peaks_of(features: FloatArray, feature_set: int, levels: int) -> FloatArray:
