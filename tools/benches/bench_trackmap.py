@@ -5,7 +5,8 @@ Figures (one JSON line each, see tools/bench), in thousands of lookups per secon
 5000 sites over 400 km (a joint every 80 m, both rails) and 2000 coverage stretches:
 - ``TrackMap.near`` (the matching a run does for every candidate: a bisection of the sites
   sorted by chainage) vs a Python scan of every site (what it did before);
-- ``passes_at`` (vigilance: how many runs passed a place) on the same map.
+- ``passes_at`` (vigilance: how many runs passed a place) on the same map;
+- ``observe``: one 400 km run's 5000 candidates (half at known sites, half new) into it.
 
 A car meets a candidate every few metres (a few per second); the goal is ten thousand times
 that, so that replaying a day's run offline is quick too.
@@ -20,7 +21,7 @@ import numpy as np
 from benchrow import row
 
 from railfbg.detect import Site, TrackMap
-from railfbg.detect.trackmap import same_rail
+from railfbg.detect.trackmap import Observation, same_rail
 
 N_SITES = 5000
 LINE_M = 400_000.0
@@ -71,6 +72,15 @@ def main() -> None:
     fast, slow = rate(q.size, indexed), rate(q.size, scan, repeat=2)
     row("trackmap near, 5000 sites", fast, "k lookups/s", "Python scan of every site", slow, GOAL)
     row("trackmap passes_at, 2000 stretches", rate(q.size, passes), "k lookups/s", goal=GOAL)
+    obs = [
+        Observation(float(x + (0.3 if k % 2 else 50.0)), np.zeros(4), "none", "left", 20.0)
+        for k, x in enumerate(xs)
+    ]
+    t0 = time.perf_counter()
+    tm.observe(obs, (0.0, LINE_M), rails="left")
+    row(
+        "trackmap observe, a 400 km run", time.perf_counter() - t0, "s", goal="<= 1 s", larger=False
+    )
 
 
 if __name__ == "__main__":

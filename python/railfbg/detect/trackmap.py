@@ -32,6 +32,7 @@ Files are JSON (format ``railfbg.trackmap``, version 1), written atomically.
 
 from __future__ import annotations
 
+import bisect
 import csv
 import itertools
 import json
@@ -279,6 +280,22 @@ def same_rail(a: str, b: str) -> bool:
     return not a or not b or a == b
 
 
+def _nearest(sites: Iterable[Site], position_m: float, benign: bool = False) -> Site | None:
+    """The site :meth:`TrackMap.near` picks among ``sites`` (all in reach)."""
+    best: Site | None = None
+    for s in sites:
+        if benign and s.is_defect:
+            continue
+        d = abs(s.chainage_m - position_m)
+        if (
+            best is None
+            or (s.is_defect and not best.is_defect)
+            or (s.is_defect == best.is_defect and d < abs(best.chainage_m - position_m))
+        ):
+            best = s
+    return best
+
+
 def _u(speed: float) -> float:
     """log10(speed / REF_SPEED), 0 where the speed is unknown or not positive."""
     return math.log10(speed / REF_SPEED) if math.isfinite(speed) and speed > 0.1 else 0.0
@@ -467,18 +484,7 @@ class TrackMap:
         """The nearest site on ``rail`` (either side unknown matches any) within the tolerance
         of ``position_m``, or None. A defect site wins over a benign one in reach: what is near
         a defect is judged by the defect. ``benign``: the nearest benign site, defects aside."""
-        best: Site | None = None
-        for s in self.within(position_m, rail, tolerance_m):
-            if benign and s.is_defect:
-                continue
-            d = abs(s.chainage_m - position_m)
-            if (
-                best is None
-                or (s.is_defect and not best.is_defect)
-                or (s.is_defect == best.is_defect and d < abs(best.chainage_m - position_m))
-            ):
-                best = s
-        return best
+        return _nearest(self.within(position_m, rail, tolerance_m), position_m, benign)
 
     def landmarks(self, rail: str = "") -> FloatArray:
         """Chainages (m) of the sites a run can align on: assets, and benign learned sites with
@@ -605,14 +611,25 @@ class TrackMap:
                     s.runs_passed += 1
         seen: set[int] = set()
         created: set[int] = set()  # sites this run found first: nothing was there before
+        # The run's candidates match the sites as they were before it (one index, and no
+        # dependence on the order of the candidates), and the sites it created.
+        before = self.within
+        fresh_x: list[float] = []
+        fresh: list[Site] = []
+        tol = self.tolerance_m
         for o in observations:
-            found = self.near(o.position_m, o.rail)
+            lo = bisect.bisect_left(fresh_x, o.position_m - tol)
+            hi = bisect.bisect_right(fresh_x, o.position_m + tol)
+            new = [f for f in fresh[lo:hi] if same_rail(o.rail, f.rail)]
+            found = _nearest(before(o.position_m, o.rail) + new, o.position_m)
             if found is None:
                 s = Site(float(o.position_m), o.rail, "feature", "learned")
                 # Every run the coverage counts here passed it, seeing nothing (and this one).
                 s.runs_passed = max(1, self.passes_at(s.chainage_m, o.rail))
                 s.quiet_before = s.runs_passed - 1
-                self._insert(s)
+                k = bisect.bisect_left(fresh_x, s.chainage_m)
+                fresh_x.insert(k, s.chainage_m)
+                fresh.insert(k, s)
                 created.add(id(s))
             else:
                 s = found
@@ -626,6 +643,8 @@ class TrackMap:
                 if s.first_run < 0:
                     s.first_run, s.first_time = run, t
                 s.last_run, s.last_time = run, t
+        self.sites.extend(fresh)
+        self._edits += 1
         for pos, kind, rail in alarms:
             hit = self.near(pos, rail)
             if hit is None:
