@@ -705,3 +705,17 @@ def test_lookups_match_a_scan_of_every_site_as_the_map_changes() -> None:
     tm.sites = tm.sites[::2]  # or replace it (the car's merge of the fleet's map)
     check()
     assert tm.passes_at(100.0, "left") == 2 and tm.passes_at(100.0, "right") == 1
+
+
+def test_a_vigilant_call_at_the_end_of_a_stream_is_not_lost() -> None:
+    det, tm = vigilant_detector(), TrackMap()
+    for seed in (1, 2):
+        x, odo = line([(50.0, 2.0)], seed=seed)
+        det.detect(x, FS, position=odo, track_map=tm)
+    x, odo = line([(397.0, 3.5)], seed=3)  # 3 m before the end: the run never passes it by 7 m
+    s = det.stream(FS, track_map=tm)
+    got = s.process(x, position=odo)
+    assert alarms(got) == []  # waiting for the strikes a wheel turn on
+    s.memory.finish(learn=False)  # (a checkpoint on the car reads the record mid-run)
+    got += s.flush()
+    assert [(round(e.position_m), e.kind) for e in alarms(got)] == [(397, "break")]

@@ -282,5 +282,5 @@ class DetectorStream:
         events = self.backend.flush((z, self._cascade.process(z).details))
         if self.memory is None:
             return events
-        events = self.memory.annotate(events)
+        events = self.memory.annotate(events, final=True)
         return events + self.memory.finish()

@@ -289,7 +289,8 @@ class RunMemory:
     def annotate(self, events: list[Event], final: bool = False) -> list[Event]:
         """The events with corrected positions and ``known`` / ``change`` (module doc), the
         vigilant calls, and the change events of candidates the network called "none" (kind
-        "crack", score 0)."""
+        "crack", score 0). ``final``: the run's last events (the vigilant calls still waiting
+        for the run to pass them are decided now)."""
         if self._changes:
             events = sorted(events + self._changes, key=lambda e: e.t)
             self._changes = []
@@ -335,8 +336,6 @@ class RunMemory:
         if self._defer:
             self._defer, events, self._held = False, self._held, []
             held = self.annotate(events, final=True)
-        elif self._pending:
-            held = self.annotate([], final=True)
         fix = self.alignment.apply
         obs = [
             Observation(float(fix(x)), p, k, self.rail, v)

@@ -328,7 +328,7 @@ class Pipeline:
         for s in self.columns:
             found = self._streams[s].flush()
             mem = self._memory.get(s)
-            new += [(s, e, end) for e in (found if mem is None else mem.annotate(found))]
+            new += [(s, e, end) for e in (found if mem is None else mem.annotate(found, True))]
         out = self._decide(new, end, final=True)
         self._end_run()
         return out
