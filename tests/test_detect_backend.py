@@ -26,17 +26,30 @@ def impacts(rng: np.random.Generator, n: int = 8000) -> np.ndarray:
 def test_backend_on_outside_blocks_equals_detect(block: int) -> None:
     det = Detector.load()
     x = impacts(np.random.default_rng(3))
-    want = det.detect(x, FS, speed=20.0, early=True)
-    assert want, "the signal must raise events for the comparison to mean anything"
+    # Detect's stream, watched: every candidate the back end closes and the network's outputs
+    # on it (whatever the model then calls), and the events.
+    seen_want: list[tuple[int, str, list[float]]] = []
+    s = det.stream(FS, early=True)
+    s.backend.observer = lambda c, k, t, pos, y: seen_want.append((c.start, k, list(y)))
+    want = s.process(x, speed=20.0) + s.flush()
+    assert [(e.t, e.kind, e.score, e.stage) for e in want] == [
+        (e.t, e.kind, e.score, e.stage) for e in det.detect(x, FS, speed=20.0, early=True)
+    ]
+    assert len(seen_want) >= 3, (
+        "the signal must raise candidates for the comparison to mean anything"
+    )
     fc = det.features
     cascade = WaveletCascade(fc.wavelet, fc.levels, [0.0] * fc.levels)
     be = det.backend(early=True)
+    seen_got: list[tuple[int, str, list[float]]] = []
+    be.observer = lambda c, k, t, pos, y: seen_got.append((c.start, k, list(y)))
     got = []
     for i in range(0, x.size, block):
         xs = x[i : i + block] * fc.input_scale
         got += be.process(xs, cascade.process(xs).details, speed=20.0)
     z = np.zeros(max(cascade.delays))
     got += be.flush((z, cascade.process(z).details))
+    assert seen_got == seen_want
     assert [(e.t, e.kind, e.score, e.stage, e.candidate) for e in got] == [
         (e.t, e.kind, e.score, e.stage, e.candidate) for e in want
     ]
