@@ -15,10 +15,9 @@ that, so that replaying a day's run offline is quick too.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 
 import numpy as np
-from benchrow import row
+from benchrow import best_rate, row
 
 from railfbg.detect import Site, TrackMap
 from railfbg.detect.trackmap import Observation, same_rail
@@ -26,15 +25,6 @@ from railfbg.detect.trackmap import Observation, same_rail
 N_SITES = 5000
 LINE_M = 400_000.0
 GOAL = ">= 30 k lookups/s"
-
-
-def rate(n: int, fn: Callable[[], object], repeat: int = 5) -> float:
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return n / best / 1e3
 
 
 def main() -> None:
@@ -69,9 +59,9 @@ def main() -> None:
         for x in q:
             tm.passes_at(float(x), "left")
 
-    fast, slow = rate(q.size, indexed), rate(q.size, scan, repeat=2)
+    fast, slow = best_rate(q.size, indexed), best_rate(q.size, scan, repeat=2)
     row("trackmap near, 5000 sites", fast, "k lookups/s", "Python scan of every site", slow, GOAL)
-    row("trackmap passes_at, 2000 stretches", rate(q.size, passes), "k lookups/s", goal=GOAL)
+    row("trackmap passes_at, 2000 stretches", best_rate(q.size, passes), "k lookups/s", goal=GOAL)
     obs = [
         Observation(float(x + (0.3 if k % 2 else 50.0)), np.zeros(4), "none", "left", 20.0)
         for k, x in enumerate(xs)

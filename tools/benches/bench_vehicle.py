@@ -16,29 +16,17 @@ from __future__ import annotations
 
 import os
 import tempfile
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import can
 import cantools
-from benchrow import row
+from benchrow import best_rate, row
 
 from railfbg.vehicle import DEFAULT_DBC, Odometer, VehicleCodec, read_log
 from railfbg.vehicle.sample import Profile, sample_run, write_log
 
 SECONDS = float(os.environ.get("BENCH_VEHICLE_SECONDS", "600"))
 GOAL = ">= 70 k frames/s (10x a saturated 1 Mbit/s bus)"
-
-
-def best_rate(n: int, fn: Callable[[], object], repeat: int = 5) -> float:
-    """Thousands of frames per second of the fastest of ``repeat`` runs of ``fn``."""
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return n / best / 1e3
 
 
 def main() -> int:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import time
+from collections.abc import Callable
 
 
 def row(
@@ -33,3 +35,14 @@ def row(
         ),
         flush=True,
     )
+
+
+def best_rate(n: int, fn: Callable[[], object], repeat: int = 5) -> float:
+    """Thousands of items per second of the fastest of ``repeat`` runs of ``fn`` over ``n``
+    items."""
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return n / best / 1e3
