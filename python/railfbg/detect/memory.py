@@ -174,7 +174,7 @@ class RunMemory:
                 site is not None
                 and trusted(site)
                 and site.runs_seen > 0
-                and site.compare(self._peaks[-1], self._speeds[-1], self._noise[-1]) == "change"
+                and site.compare(*self._signature(-1)) == "change"
             ):
                 e = Event(t, position_m, "crack", 0.0, c.amplitude, candidate=c.start)
                 self._changes.append(e)

@@ -173,9 +173,9 @@ class Site:
 
     def spread(self, speed: float = float("nan"), predictive: bool = False) -> FloatArray:
         """Per scale spread (decades) of the signature about its fit, with
-        :data:`SPREAD_PRIOR` worth :data:`SPREAD_PRIOR_WEIGHT` observations: how far a like
-        candidate may lie (strict: a candidate that is not like its site is not known).
-        ``predictive``: the spread a cautious judge gives the next candidate's log10 peak at
+        :data:`SPREAD_PRIOR` worth :data:`SPREAD_PRIOR_WEIGHT` observations (what ``railfbg
+        trackmap show`` reports). ``predictive``: the spread :meth:`compare` judges with, that
+        of the next candidate's log10 peak at
         ``speed`` (m/s; NaN: the reference speed): the residual spread of the runs seen (2
         parameters fitted) with the prior worth :data:`SPREAD_PRIOR_WEIGHT` observations,
         widened by the fit's own uncertainty there (few runs, or a speed far from those
