@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import signal
 import socket
 import threading
 import time
@@ -371,8 +372,19 @@ def test_record_cli_writes_a_valid_capture(
     assert main(["record", "udp://127.0.0.1:0", "-o", str(out), "--seconds", "-1"]) == 2
 
 
-def test_record_cli_ends_cleanly_on_sigint_with_a_valid_file(tmp_path: Path) -> None:
-    import signal
+@pytest.mark.parametrize(
+    ("sig", "inherited"),
+    [
+        (signal.SIGINT, signal.SIG_DFL),
+        # A background job of a shell without job control starts with SIGINT ignored.
+        (signal.SIGINT, signal.SIG_IGN),
+        (signal.SIGTERM, signal.SIG_DFL),
+    ],
+    ids=["sigint", "sigint-inherited-ignored", "sigterm"],
+)
+def test_record_cli_ends_cleanly_on_a_signal_with_a_valid_file(
+    tmp_path: Path, sig: signal.Signals, inherited: signal.Handlers
+) -> None:
     import subprocess
     import sys
 
@@ -382,6 +394,7 @@ def test_record_cli_ends_cleanly_on_sigint_with_a_valid_file(tmp_path: Path) -> 
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, inherited),
     )
     try:
         assert proc.stdout is not None
@@ -391,7 +404,7 @@ def test_record_cli_ends_cleanly_on_sigint_with_a_valid_file(tmp_path: Path) -> 
         counts = counts_for(50 * SPF, seed=7)
         send(port, datagrams_for(counts))
         time.sleep(0.3)
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         rest, err = proc.communicate(timeout=10)
     finally:
         proc.kill()

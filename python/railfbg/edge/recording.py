@@ -2,15 +2,21 @@
 
 The recorder is the engine's acquisition side without the DSP (crates/engine record.rs): a Rust
 thread receives datagrams in batches, checks and reorders them, and a second one writes them to
-the capture verbatim, so it keeps up at 1 MS/s whatever Python does. Ctrl-C (SIGINT) or
-``--seconds`` ends it with a valid file; the fault counters are printed at the end.
+the capture verbatim, so it keeps up at 1 MS/s whatever Python does. Ctrl-C (SIGINT), SIGTERM
+(a supervisor's stop) or ``--duration-s`` ends it with a valid file; the fault counters are printed
+at the end. The recorder installs its own handlers for both signals, so it also stops when it was
+started with SIGINT ignored (a background job of a shell without job control).
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import signal
+import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,27 +39,51 @@ class RecordResult:
     counters: dict[str, Any]
 
 
+@contextmanager
+def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
+    """SIGINT and SIGTERM set ``stop`` while inside; the previous handlers come back after.
+    Off the main thread (where Python cannot install handlers) KeyboardInterrupt still ends
+    the recording."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    sigs = (signal.SIGINT, signal.SIGTERM)
+    before = {s: signal.getsignal(s) for s in sigs}
+    for s in sigs:
+        signal.signal(s, lambda *_: stop.set())
+    try:
+        yield
+    finally:
+        for s, h in before.items():
+            signal.signal(s, h)
+
+
 def record(
     source: str,
     path: Path,
     seconds: float | None = None,
     jitter_datagrams: int = 16,
     on_start: Any = None,
+    stop: threading.Event | None = None,
 ) -> RecordResult:
     """Record ``source`` (``udp://host:port``) into ``path`` for ``seconds`` (None: until
-    KeyboardInterrupt). ``on_start``, if given, is called with the bound ``host:port``."""
-    rec = _core.Recorder(source, str(path), jitter_datagrams=jitter_datagrams)
-    if on_start is not None:
-        on_start(rec.local_addr)
-    t0 = time.monotonic()
-    try:
-        while seconds is None or time.monotonic() - t0 < seconds:
-            left = 0.2 if seconds is None else min(0.2, seconds - (time.monotonic() - t0))
-            time.sleep(max(left, 0.0))
-    except KeyboardInterrupt:
-        pass
-    finally:
-        counters = rec.stop()
+    SIGINT, SIGTERM or ``stop`` is set). ``on_start``, if given, is called with the bound
+    ``host:port``."""
+    stop = stop or threading.Event()
+    with _stop_on_signals(stop):
+        rec = _core.Recorder(source, str(path), jitter_datagrams=jitter_datagrams)
+        t0 = time.monotonic()
+        try:
+            if on_start is not None:
+                on_start(rec.local_addr)
+            while seconds is None or time.monotonic() - t0 < seconds:
+                left = 0.2 if seconds is None else min(0.2, seconds - (time.monotonic() - t0))
+                if stop.wait(max(left, 0.0)):
+                    break
+        except KeyboardInterrupt:
+            pass
+        finally:
+            counters = rec.stop()
     return RecordResult(path, time.monotonic() - t0, counters)
 
 
@@ -65,7 +95,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         description=(
             "Receive interrogator datagrams on udp://HOST:PORT and write them, in sequence "
             "order and byte for byte, to a capture file. Damaged datagrams are skipped and "
-            "counted; gaps stay gaps (the sequence numbers show them). Ctrl-C ends the "
+            "counted; gaps stay gaps (the sequence numbers show them). Ctrl-C or SIGTERM ends the "
             "recording with a valid file."
         ),
     )
