@@ -16,6 +16,7 @@ from railfbg.detect.calibrate import (
     brier,
     choose_point,
     fit_calibration,
+    plain_rate,
     reliability,
 )
 from railfbg.detect.classes import Calibration, Decision, OperatingPoint, softmax
@@ -85,10 +86,28 @@ def test_lowest_threshold_keeps_the_budget_and_no_lower_one_does() -> None:
     assert reached["break_per_100km"] <= budget.break_per_100km
     assert reached["crack_per_1000_features"] <= budget.crack_per_1000_features
     assert 0 < point.break_min <= 1 and 0 < point.crack_min <= 1
-    # The vigilant budget leaves the feature passes free: its break threshold is never higher.
-    vpoint, vreached = choose_point(probs, z, VIGILANT_BUDGET)
-    assert vpoint.break_min <= point.break_min
+    # The vigilant budget keeps plain track within its own (feature passes are free).
+    _, vreached = choose_point(probs, z, VIGILANT_BUDGET)
     assert vreached["break_per_100km"] <= VIGILANT_BUDGET.break_per_100km
+    assert vreached["crack_per_100km"] <= VIGILANT_BUDGET.crack_per_100km
+
+
+def test_plain_rate_counts_plain_track_alarms_of_either_class_per_100_km() -> None:
+    # Four candidates on 2.5 km of plain track (and one near a feature, one near a defect).
+    z = Zones(np.array([0, 0, 0, 0, 1, 2]), np.array([-1, -1, -1, -1, 0, -1]), 1, 2.5)
+    p = np.array(
+        [
+            [0.2, 0.1, 0.7],  # break (0.7 >= 0.5)
+            [0.3, 0.6, 0.1],  # crack (0.6 >= 0.4)
+            [0.6, 0.3, 0.1],  # neither
+            [0.1, 0.45, 0.45],  # crack: below the break threshold, above the crack one
+            [0.0, 0.0, 1.0],  # at a feature: not plain track
+            [0.0, 0.0, 1.0],  # at a defect
+        ]
+    )
+    assert plain_rate(p, z, OperatingPoint(break_min=0.5, crack_min=0.4)) == 3 / 2.5 * 100
+    assert plain_rate(p, z, OperatingPoint(break_min=0.99, crack_min=0.99)) == 0.0
+    assert plain_rate(p, Zones(z.zone, z.feature_run, 1, 0.0), OperatingPoint(0.5, 0.4)) == 0.0
 
 
 def test_decision_vigilant_point_round_trips_in_the_model_file(tmp_path: Path) -> None:

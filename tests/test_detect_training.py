@@ -272,6 +272,41 @@ def test_table_rows_called_a_defect_are_the_detectors_events(corpus: Path) -> No
     reached = cal.meta["calibration"]["final"]
     assert reached["break_per_1000_features"] <= cfg.budget.break_per_1000_features
     assert reached["vigilant"]["budget"]["break_per_1000_features"] == 1000.0
+    # The vigilant point is chosen on the runs of the sensor without spikes (variant 0) alone:
+    # the same point as choosing on a table of those runs, and another than on every run.
+    from railfbg.detect.calibrate import VIGILANT_BUDGET, choose_point, plain_rate, zones
+    from railfbg.detect.classes import OperatingPoint
+    from railfbg.detect.training import calibration_passes
+
+    assert reached["vigilant"]["sensors"] == "without spikes"
+    share, seed = 0.3, cfg.seed
+    held = calibration_passes(np.array([r["pass"] for r in tab.runs]), share, seed)
+    held_tab = tab.select_mask(held)
+    probs = d.calibration.probabilities(cal.network.predict(held_tab.x))
+    quiet = np.array([r["variant"] == 0 for r in held_tab.runs])
+    q = held_tab.select_mask(quiet)
+    chosen, _ = choose_point(probs[quiet[held_tab.run]], zones(q), VIGILANT_BUDGET)
+
+    def never_stricter(p: OperatingPoint) -> OperatingPoint:
+        return OperatingPoint(
+            min(p.break_min, d.point.break_min), min(p.crack_min, d.point.crack_min)
+        )
+
+    want = never_stricter(chosen)
+    assert d.vigilant == want
+    loud = held_tab.select_mask(~quiet)
+    spiky = plain_rate(probs[~quiet[held_tab.run]], zones(loud), want)
+    assert reached["vigilant"]["spiky_plain_per_100km"] == round(spiky, 2)
+    every = train_table(
+        tab,
+        dataclasses.replace(
+            cfg, calibration_share=0.3, n_hidden=3, members=1, vigilant_spike_free=False
+        ),
+    )
+    assert every.meta["calibration"]["final"]["vigilant"]["sensors"] == "all"
+    on_all = choose_point(probs, zones(held_tab), VIGILANT_BUDGET)[0]
+    assert every.decision.vigilant == never_stricter(on_all)
+    assert on_all != chosen  # the spiky runs move it on this table
 
 
 def test_a_committee_round_trips_and_votes(tmp_path: Path) -> None:

@@ -15,7 +15,8 @@ break. Both thresholds, the budget and the rates reached are written into the mo
 The vigilant point serves only where a track map has looked and found nothing, and at defect
 sites (railfbg.detect.memory): there the map, not the threshold, keeps the features' alarms
 away, so it is chosen the same way on the plain-track budget alone (:data:`VIGILANT_BUDGET`:
-every feature pass may alarm, plain track keeps its 7 + 3 per 100 km).
+every feature pass may alarm; plain track gets the track-memory goal of 1 stray alarm per 100
+km, 0.7 for breaks and 0.3 for cracks), and it is never stricter than the default point.
 """
 
 from __future__ import annotations
@@ -52,11 +53,14 @@ class AlarmBudget:
 
 VIGILANT_BUDGET = AlarmBudget(
     break_per_1000_features=1000.0,
-    break_per_100km=AlarmBudget.break_per_100km,
+    break_per_100km=0.7,
     crack_per_1000_features=1000.0,
-    crack_per_100km=AlarmBudget.crack_per_100km,
+    crack_per_100km=0.3,
 )
-"""The vigilant point's budget (module doc): 1000 per 1000 feature passes is no limit."""
+"""The vigilant point's budget (module doc): 1000 per 1000 feature passes is no limit; plain
+track, where vigilance applies, gets the track-memory goal (<= 1 stray alarm per 100 km), split
+70/30 as the default budget is. A budget of 7 + 3 per 100 km (the single-pass goal) gave 16-18
+stray alarms per 100 km on 24 held-out route lines (docs/detection.md)."""
 
 
 def fit_calibration(y: npt.ArrayLike, labels: npt.ArrayLike, l2: float = 1e-3) -> Calibration:
@@ -209,6 +213,14 @@ def choose_point(
         "plain_km": round(z.plain_km, 1),
     }
     return OperatingPoint(break_min=tb, crack_min=tc), reached
+
+
+def plain_rate(p: FloatArray, z: Zones, point: OperatingPoint) -> float:
+    """Alarms per 100 km of plain track that ``point`` raises on calibrated probabilities
+    ``p`` float64[n, 3] of a table's candidates in zones ``z`` (0 with no plain track)."""
+    alarm = (p[:, 2] >= point.break_min) | (p[:, 1] >= point.crack_min)
+    n = int(np.count_nonzero(alarm & (z.zone == 0)))
+    return 100.0 * n / z.plain_km if z.plain_km > 0 else 0.0
 
 
 def finite_rows(x: FloatArray) -> npt.NDArray[np.bool_]:

@@ -35,9 +35,10 @@ from railfbg.detect.calibrate import (
     choose_point,
     finite_rows,
     fit_calibration,
+    plain_rate,
     zones,
 )
-from railfbg.detect.classes import Decision
+from railfbg.detect.classes import Decision, OperatingPoint
 from railfbg.detect.config import FeatureConfig
 from railfbg.detect.corpus import Pass
 from railfbg.detect.dataset import PAPER_SNRS, add_noise, targets
@@ -91,6 +92,14 @@ class TrainConfig:
     vigilant_budget: AlarmBudget | None = VIGILANT_BUDGET
     """The budget the vigilant point (used with a track map: railfbg.detect.memory) is chosen
     for; None: the model has no vigilant point."""
+    vigilant_spike_free: bool = True
+    """Choose the vigilant point on the calibration runs read by sensors without single-sample
+    spikes. The vigilant point serves the car, whose interrogator cannot make them: a glitch
+    of a microsecond at 1 MS/s reaches the 1 kHz signal divided by about a thousand, and a
+    sample out of range is flagged invalid, not passed on. Spikes of 3-30 signal deviations
+    at 1 kHz (third-party loggers) would otherwise set the vigilant point alone: they are half
+    of the calibration passes' plain-track candidates and most of those scored highest. The
+    point's plain-track rate on the spiky runs is written beside it in the manifest."""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -258,6 +267,45 @@ def calibration_passes(passes: npt.ArrayLike, share: float, seed: int) -> npt.ND
     return u < share
 
 
+def _spiky_runs(table: Table) -> npt.NDArray[np.bool_]:
+    """Runs of ``table`` read by a sensor with spikes (its variant's ``spikes_per_s`` > 0)."""
+    variants = table.meta.get("variants", [])
+    return np.array(
+        [
+            bool(variants[r["variant"]].get("spikes_per_s"))
+            if r["variant"] < len(variants)
+            else False
+            for r in table.runs
+        ],
+        dtype=bool,
+    )
+
+
+def _vigilant_point(
+    cal: Table, pc: FloatArray, cfg: TrainConfig, default: OperatingPoint
+) -> tuple[OperatingPoint, dict[str, Any]]:
+    """The vigilant point on the calibration table ``cal`` (calibrated probabilities ``pc``):
+    on its spike-free runs when ``cfg.vigilant_spike_free`` (and there are some), never
+    stricter than the ``default`` point, with the plain-track rates it gives there and on the
+    spiky runs."""
+    assert cfg.vigilant_budget is not None
+    spiky = _spiky_runs(cal)
+    split = cfg.vigilant_spike_free and bool(spiky.any()) and not bool(spiky.all())
+    quiet = cal.select_mask(~spiky) if split else cal
+    rows = ~spiky[cal.run] if split else np.ones(cal.run.size, dtype=bool)
+    point, reached = choose_point(pc[rows], zones(quiet), cfg.vigilant_budget)
+    point = OperatingPoint(
+        break_min=min(point.break_min, default.break_min),
+        crack_min=min(point.crack_min, default.crack_min),
+    )
+    reached["sensors"] = "without spikes" if split else "all"
+    reached["plain_per_100km"] = round(plain_rate(pc[rows], zones(quiet), point), 2)
+    if split:
+        loud = cal.select_mask(spiky)
+        reached["spiky_plain_per_100km"] = round(plain_rate(pc[~rows], zones(loud), point), 2)
+    return point, reached
+
+
 def train_table(table: Table, config: TrainConfig | None = None) -> Detector:
     """An event detector from a candidate table: both networks fitted on the passes not held
     back, the calibrations and operating points (for ``config.budget``) on those held back.
@@ -301,7 +349,7 @@ def train_table(table: Table, config: TrainConfig | None = None) -> Detector:
         point, reached = choose_point(pc, z, cfg.budget)
         vigilant = None
         if cfg.vigilant_budget is not None:
-            vigilant, reached["vigilant"] = choose_point(pc, z, cfg.vigilant_budget)
+            vigilant, reached["vigilant"] = _vigilant_point(cal, pc, cfg, point)
         decision = Decision(c, point, vigilant)
         manifest["calibration"] = {
             "passes": int(np.unique([r["pass"] for r in cal.runs]).size),
