@@ -55,7 +55,8 @@ def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
         yield
     finally:
         for s, h in before.items():
-            signal.signal(s, h)
+            # None: a handler Python did not install and cannot put back; the default then.
+            signal.signal(s, signal.SIG_DFL if h is None else h)
 
 
 def record(
