@@ -24,10 +24,12 @@ import os
 import subprocess
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import pywt
+from benchrow import best_rate as _best_rate
 from benchrow import row
 from scipy import signal
 
@@ -38,16 +40,8 @@ SECONDS = float(os.environ.get("BENCH_DSP_SECONDS", "2"))
 # Ours run as a stream of 65536-sample blocks (65 ms at 1 MS/s), the way the engine feeds them;
 # the scipy/pywt baselines get the whole signal in one call, which favours them.
 BLOCK = 65536
-
-
-def best_rate(n: int, fn: Callable[[], object], repeat: int = 5) -> float:
-    """Millions of input samples per second of the fastest of ``repeat`` runs of ``fn``."""
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return n / best / 1e6
+# Rates here are millions of input samples per second.
+best_rate = partial(_best_rate, per=1e6)
 
 
 def stream(process: Callable[[np.ndarray], object], x: np.ndarray) -> object:

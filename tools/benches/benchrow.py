@@ -37,12 +37,12 @@ def row(
     )
 
 
-def best_rate(n: int, fn: Callable[[], object], repeat: int = 5) -> float:
-    """Thousands of items per second of the fastest of ``repeat`` runs of ``fn`` over ``n``
-    items."""
+def best_rate(n: int, fn: Callable[[], object], repeat: int = 5, per: float = 1e3) -> float:
+    """Items per second, in units of ``per`` (thousands by default), of the fastest of
+    ``repeat`` runs of ``fn`` over ``n`` items."""
     best = float("inf")
     for _ in range(repeat):
         t0 = time.perf_counter()
         fn()
         best = min(best, time.perf_counter() - t0)
-    return n / best / 1e3
+    return n / best / per
