@@ -65,12 +65,10 @@ def record(
     seconds: float | None = None,
     jitter_datagrams: int = 16,
     on_start: Any = None,
-    stop: threading.Event | None = None,
 ) -> RecordResult:
     """Record ``source`` (``udp://host:port``) into ``path`` for ``seconds`` (None: until
-    SIGINT, SIGTERM or ``stop`` is set). ``on_start``, if given, is called with the bound
-    ``host:port``."""
-    stop = stop or threading.Event()
+    SIGINT or SIGTERM). ``on_start``, if given, is called with the bound ``host:port``."""
+    stop = threading.Event()
     with _stop_on_signals(stop):
         rec = _core.Recorder(source, str(path), jitter_datagrams=jitter_datagrams)
         t0 = time.monotonic()
