@@ -411,6 +411,28 @@ def test_route_judging_counts_each_alarm_where_it_falls() -> None:
     assert row["break_recall_new"] == 1.0 and np.isnan(row["crack_recall_new"])
 
 
+def test_route_inspection_marks_false_alarms_and_keeps_the_defects_found() -> None:
+    from railfbg.detect import routes
+
+    fs, n = 1000.0, 20001
+    truth = np.linspace(0.0, 400.0, n)
+    run = routes.Run(np.zeros(n), truth, truth + 1.0, fs, ((53.0, "break"),), 20.0, 30.0, 1, 0)
+    tm = routes.asset_map()
+    # The run's alarms made defect sites: one at the frog (no defect there), one at the break.
+    tm.observe([], (0.0, 400.0), [(137.5, "break", ""), (53.4, "break", "")])
+    assert sorted(s.chainage_m for s in tm.defects()) == [53.4, 137.5]
+    events = [
+        Event(138.0 / 20.0, 137.5, "break", 0.9),  # the wheel was at 138 m: 0.5 m from the frog
+        Event(54.5 / 20.0, 53.4, "break", 0.9),  # at 54.5 m: 1.5 m from the break
+        Event(300.0 / 20.0, 299.0, "crack", 0.9, known=True),  # known: no alarm to inspect
+    ]
+    routes._inspect(tm, run, events)
+    assert [s.chainage_m for s in tm.defects()] == [53.4]
+    frog = tm.near(137.5)
+    assert frog is not None and (frog.kind, frog.marked_known) == ("frog", True)
+    assert tm.near(299.0) is None
+
+
 # -- coverage and vigilance ---------------------------------------------------------------
 
 
@@ -524,6 +546,49 @@ def test_a_new_impact_where_the_map_saw_nothing_is_judged_vigilantly() -> None:
         got += s.process(x[k : k + 997], position=odo[k : k + 997])
     got += s.flush()
     assert [(e.kind, round(e.score, 6)) for e in alarms(got)] == [("break", 0.3)]
+
+
+class Quiet(Graded):
+    """Toy network that calls nothing anything: p_break 0.01 whatever the input."""
+
+    def predict(self, x: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        n = np.atleast_2d(np.asarray(x, dtype=np.float64)).shape[0]
+        return np.log(np.tile([0.98, 0.01, 0.01], (n, 1)))
+
+
+def test_an_impact_as_hard_as_the_lines_joints_where_the_map_saw_nothing_is_a_break() -> None:
+    det = vigilant_detector()
+    det = Detector(Quiet(), det.features, decision=det.decision)
+    joints = [(50.0, 2.0), (100.0, 2.0), (150.0, 2.0), (200.0, 2.0)]
+    tm, few = TrackMap(), TrackMap()
+    for seed in (1, 2, 3):  # three quiet runs: each joint a site with a signature of 3 runs
+        x, odo = line(joints, seed=seed)
+        det.detect(x, FS, position=odo, track_map=tm)
+        x, odo = line(joints[:2], seed=seed)
+        det.detect(x, FS, position=odo, track_map=few)
+    assert all(s.n == 3 for s in tm.sites) and len(tm.sites) == 4
+
+    def called(impacts: list[tuple[float, float]], m: TrackMap | None) -> list[tuple[str, float]]:
+        x, odo = line(joints + impacts, seed=7)
+        copy = None if m is None else TrackMap.from_dict(m.to_dict())
+        events = alarms(det.detect(x, FS, position=odo, track_map=copy))
+        return [(e.kind, round(e.position_m)) for e in events]
+
+    # 1.5 times a joint's strike at 250 m: the network calls it nothing, on its own or with a
+    # map; where the map has passed twice, seen nothing and knows how hard its joints strike,
+    # it is a break.
+    assert called([(250.0, 3.0)], None) == []
+    assert called([(250.0, 3.0)], tm) == [("break", 250)]
+    # Half a joint's strike is not; nor is any strike where the map knows fewer than 3 sites.
+    assert called([(250.0, 1.0)], tm) == []
+    assert called([(250.0, 3.0)], few) == []
+    bare = TrackMap()  # two runs passed and saw nothing at all: no joints to compare with
+    for _ in range(2):
+        bare.observe([], (0.0, 400.0))
+    x, odo = line([(250.0, 3.0)], seed=7)
+    assert alarms(det.detect(x, FS, position=odo, track_map=bare)) == []
+    # A wheel flat strikes that hard once a turn (2.9 m) wherever the car is: set aside.
+    assert called([(300.0 + 2.9 * k, 3.0) for k in range(6)], tm) == []
 
 
 def test_a_defect_site_is_judged_vigilantly_on_every_later_run() -> None:

@@ -38,7 +38,16 @@ from railfbg.detect.candidates import Candidate
 from railfbg.detect.classes import CLASSES, Decision
 from railfbg.detect.config import FeatureConfig
 from railfbg.detect.events import Event
-from railfbg.detect.trackmap import MIN_RUNS_FOR_CHANGE, Observation, Site, TrackMap, peaks_of
+from railfbg.detect.trackmap import (
+    MIN_RUNS_FOR_CHANGE,
+    NOISE_PEAK,
+    REF_SPEED,
+    Observation,
+    Site,
+    TrackMap,
+    peaks_of,
+    same_rail,
+)
 
 FloatArray = npt.NDArray[np.float64]
 ALIGN_WINDOW = 400
@@ -53,6 +62,10 @@ SHADOW_M = 2.0
 (railfbg.detect.trackmap.TOLERANCE_M) and the aligned odometry's residual error (about half a
 metre). Whatever else shakes the axle box near a feature on every run (the bogie's other
 wheelset striking it a wheelbase away) is a site of its own once seen."""
+
+
+TYPICAL_SITES = 3
+"""Established sites the line's typical strike needs (fewer: no such reference)."""
 
 
 WHEEL_TURN_M = (2.2, 3.6)
@@ -135,6 +148,7 @@ class RunMemory:
         self._decision = decision if decision is not None and decision.vigilant else None
         self._outputs: dict[int, tuple[Event, FloatArray]] = {}  # candidate -> (seen, outputs)
         self._pending: list[tuple[Event, Event]] = []  # (default call, vigilant call) waiting
+        self._typical: tuple[object, FloatArray, FloatArray] | None = None
         self.alignment: Alignment = IDENTITY
         self.record: tuple[
             list[Observation], tuple[float, float] | None, list[tuple[float, str, str]]
@@ -207,6 +221,44 @@ class RunMemory:
             return float("nan")
         return abs(self._odometer(t) - self._odometer(t - dt)) / dt
 
+    def typical(self, speed: float) -> FloatArray | None:
+        """Per scale, the log10 peak (g) the line's typical site strikes at ``speed`` (m/s):
+        the median, over the map's established benign sites on this rail (trusted, with a
+        signature of :data:`MIN_RUNS_FOR_CHANGE` runs or more: its joints, frogs and
+        switches, not one-off candidates), of each site's fit at that speed. None without a
+        finite speed or with fewer than :data:`TYPICAL_SITES` such sites."""
+        if self._typical is None or self._typical[0] != self.map.version:
+            fits = [
+                s.speed_fit()
+                for s in self.map.sites
+                if same_rail(s.rail, self.rail)
+                and s.n >= MIN_RUNS_FOR_CHANGE
+                and s.runs_seen >= MIN_RUNS_FOR_CHANGE
+                and trusted(s)
+            ]
+            if len({a.size for a, _ in fits}) != 1:  # none, or another model's scales too
+                fits = []
+            a, b = (np.array([f[k] for f in fits], dtype=np.float64) for k in (0, 1))
+            self._typical = (self.map.version, a, b)
+        _, a, b = self._typical
+        if len(a) < TYPICAL_SITES or not (math.isfinite(speed) and speed > 0.1):
+            return None
+        return np.asarray(np.median(a + b * math.log10(speed / REF_SPEED), axis=0))
+
+    def _struck_like_a_feature(self, i: int) -> bool:
+        """Whether candidate ``i`` strikes at least as hard as the line's typical site at its
+        speed on every scale (:meth:`typical`, raised to what the run's noise alone reaches
+        there)."""
+        if not 0 <= i < len(self._peaks):
+            return False
+        peaks, speed, noise = self._signature(i)
+        want = self.typical(speed)
+        if want is None or want.size != peaks.size:
+            return False
+        if noise is not None and noise.size == peaks.size:
+            want = np.log10(10.0**want + NOISE_PEAK * 10.0**noise)
+        return bool(np.all(peaks >= want))
+
     def span(self, position_m: float) -> None:
         """An odometer position (m) the run reached (the block ends)."""
         if math.isfinite(position_m):
@@ -271,14 +323,22 @@ class RunMemory:
         kv, score = self._decision.final(y, vigilant=True)
         if site is not None and site.is_defect:  # at least its kind
             if CLASSES.index(kv) < CLASSES.index(site.kind):
-                p = self._decision.probabilities(y)
                 kv = site.kind
-                score = 0.0 if p is None else float(np.atleast_2d(p)[0, CLASSES.index(kv)])
+                score = self._probability(y, kv)
         elif not self._vigilant_at(self._place(e)):
             return e, False
+        elif kv != "break" and self._struck_like_a_feature(self._by_start.get(e.candidate, -1)):
+            kv, score = "break", self._probability(y, "break")
         if CLASSES.index(kv) <= CLASSES.index(e.kind):  # none < crack < break
             return e, False
         return dataclasses.replace(e, kind=kv, score=score), site is None or not site.is_defect
+
+    def _probability(self, y: FloatArray, kind: str) -> float:
+        """The network's calibrated probability of ``kind`` for outputs ``y`` (0 without a
+        calibration)."""
+        assert self._decision is not None
+        p = self._decision.probabilities(y)
+        return 0.0 if p is None else float(np.atleast_2d(p)[0, CLASSES.index(kind)])
 
     def _place(self, e: Event) -> float:
         return float(self.alignment.apply(e.position_m))

@@ -192,6 +192,13 @@ class Site:
         lever = 1.0 + 1.0 / n + (_u(speed) - ubar) ** 2 / sxx
         return np.asarray(np.sqrt(var * lever))
 
+    def speed_fit(self) -> tuple[FloatArray, FloatArray]:
+        """Per scale, the signature's log10 peak (g) at :data:`REF_SPEED` and its slope against
+        log10 speed (``expected`` at speed v is the first plus the second times
+        log10(v / REF_SPEED))."""
+        a, b, _ = self._fit()
+        return a, b
+
     def expected(self, speed: float) -> FloatArray:
         """Per scale log10 peak expected at ``speed`` (m/s; NaN: the reference speed)."""
         a, b, _ = self._fit()
@@ -331,6 +338,12 @@ class TrackMap:
     def __len__(self) -> int:
         return len(self.sites)
 
+    @property
+    def version(self) -> tuple[int, int, int]:
+        """Changes so far (the sites list, its length, the edits made through the methods): a
+        key for what a reader derives from the map and keeps."""
+        return (id(self.sites), len(self.sites), self._edits)
+
     # -- files ---------------------------------------------------------------------------
 
     def to_dict(self) -> dict[str, Any]:
@@ -467,7 +480,7 @@ class TrackMap:
         return [s for s in order[lo:hi] if same_rail(rail, s.rail)]
 
     def _index(self) -> tuple[FloatArray, list[Site]]:
-        key = (id(self.sites), len(self.sites), self._edits)
+        key = self.version
         if self._index_of is None or self._index_of[0] != key:
             order = sorted(self.sites, key=lambda s: s.chainage_m)
             x = np.array([s.chainage_m for s in order], dtype=np.float64)
