@@ -433,6 +433,36 @@ def test_route_inspection_marks_false_alarms_and_keeps_the_defects_found() -> No
     assert tm.near(299.0) is None
 
 
+def test_evaluate_routes_cli_writes_every_map_and_history_count(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from railfbg.detect import routes
+
+    out = tmp_path / "routes"
+    argv = ["evaluate-routes", "-o", str(out), "--history", "1", "--tests", "1", "--lines", "1"]
+    assert main(argv) == 0
+    assert "# Route evaluation: track memory" in capsys.readouterr().out
+    result = json.loads((out / "routes.json").read_text())
+    assert set(result) == {"none", *routes.MAPS}
+    assert all(set(result[m]) == {"0", "1"} for m in routes.MAPS)
+    # One test run of one line: every feature passed once, the defects of the first test run.
+    first = [kind for t, _, kind in routes.DEFECTS if t == 0]
+    for cells in result.values():
+        for row in cells.values():
+            assert row["feature_passes"] == len(routes.FEATURES)
+            assert (row["breaks_new"], row["cracks_new"]) == (
+                first.count("break"),
+                first.count("crack"),
+            )
+            assert 0.0 < row["plain_km"] < routes.LINE_M / 1000.0
+    assert (out / "routes.md").read_text().count("| assets, inspected |") == 2
+    assert (out / "routes.png").read_bytes()[:4] == b"\x89PNG"
+    # A nonsense count is a one-line usage error.
+    assert main(["evaluate-routes", "-o", str(out), "--tests", "0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--tests" in err and "\n" not in err and "Traceback" not in err
+
+
 # -- coverage and vigilance ---------------------------------------------------------------
 
 

@@ -15,16 +15,15 @@ runs on the true positions (from the simulation, not the odometer): an alarm (a 
 any other is a stray alarm on plain track. The map keeps learning through the test runs (a
 defect found stays a defect site: the next run reports it again). Maps:
 
-- ``learned``: empty at the start; it learns from the runs alone;
-- ``learned, marked``: the same, with a person marking each history run's alarms at features
-  as false alarms (``TrackMap.mark_known``, the dashboard's mark);
+- ``learned``: empty at the start; it learns from the runs alone, and nobody marks anything;
 - ``assets``: starts from the line's asset register (every feature's chainage and kind);
-- ``assets, inspected``: the same, with the maintenance team acting on every alarm after each
-  run, history and test runs alike, as the product expects of it: an alarm with no defect
-  within 2 m is marked a false alarm (``TrackMap.mark_known``); a defect found stays a defect
-  site. Without the team a false alarm makes a defect site that is reported again on every run
-  until somebody looks (nothing dangerous is learned away), so ``assets`` counts one false
-  alarm once per later run, ``assets, inspected`` once.
+- ``learned, inspected`` and ``assets, inspected``: the same, with the maintenance team acting
+  on every alarm after each run, history and test runs alike, as the product expects of it: an
+  alarm with no defect within 2 m is marked a false alarm (``TrackMap.mark_known``, the
+  dashboard's mark); a defect found stays a defect site. Without the team a false alarm makes a
+  defect site that is reported again on every run until somebody looks (nothing dangerous is
+  learned away), so the maps without it count one false alarm once per later run, those with
+  it once.
 """
 
 from __future__ import annotations
@@ -66,7 +65,7 @@ DEFECTS: tuple[tuple[int, float, str], ...] = (
     (2, 378.0, "crack"),
 )
 HISTORY_COUNTS = (0, 1, 2, 4, 8)
-MAPS = ("learned", "learned, marked", "assets", "assets, inspected")
+MAPS = ("learned", "learned, inspected", "assets", "assets, inspected")
 SNRS = (100.0, 30.0, 10.0)
 DEFECT_RADIUS_M = 2.0
 FEATURE_RADIUS_M = 3.0
@@ -261,15 +260,6 @@ def judge(
     tally.plain_alarms += int(np.sum(alarm & ~used))
 
 
-def _mark_false_alarms(tm: TrackMap, run: Run, events: Sequence[Event]) -> None:
-    """The operator: every alarm within 3 m of a true feature is marked known."""
-    final = [e for e in events if e.stage == "final" and e.kind != "none" and not e.known]
-    truth = _true_positions(run, final)
-    for e, p in zip(final, truth, strict=True):
-        if any(abs(p - f) <= FEATURE_RADIUS_M for f, _ in FEATURES):
-            tm.mark_known(e.position_m)
-
-
 def _inspect(tm: TrackMap, run: Run, events: Sequence[Event]) -> None:
     """The maintenance team: every alarm with no defect within :data:`DEFECT_RADIUS_M` of where
     the wheel truly was is marked a false alarm."""
@@ -305,12 +295,10 @@ def evaluate_routes(
             if progress is not None:
                 progress(f"{name}, {n} history runs")
             tm = asset_map() if name.startswith("assets") else TrackMap()
-            inspected = name == "assets, inspected"
+            inspected = name.endswith(", inspected")
             for run in runs[:n]:
                 ev = det.detect(run.accel, run.fs, position=run.odometer, track_map=tm)
-                if name == "learned, marked":
-                    _mark_false_alarms(tm, run, ev)
-                elif inspected:
+                if inspected:
                     _inspect(tm, run, ev)
             tally, seen = Tally(), {}
             for i, run in enumerate(tests):

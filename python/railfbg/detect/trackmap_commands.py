@@ -79,10 +79,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="alarms on a line run many times, with track memory; Markdown + PNG report",
         description=(
             "Simulate one 400 m line run many times (railfbg.detect.routes), replay 0, 1, 2, 4 "
-            "and 8 history runs into a track map (empty, marked by an operator, from the "
-            "asset register, or from the register with the maintenance team marking every "
-            "false alarm after each run), and judge the test runs with new defects. Writes "
-            "routes.md, routes.json and routes.png."
+            "and 8 history runs into a track map (empty, or from the asset register; with or "
+            "without the maintenance team marking every false alarm after each run), and "
+            "judge the test runs with new defects. Writes routes.md, routes.json and "
+            "routes.png."
         ),
     )
     ev.add_argument("-o", "--output", type=Path, required=True, help="report directory")
