@@ -586,7 +586,7 @@ class Quiet(Graded):
         return np.log(np.tile([0.98, 0.01, 0.01], (n, 1)))
 
 
-def test_an_impact_as_hard_as_the_lines_joints_where_the_map_saw_nothing_is_a_break() -> None:
+def test_an_impact_as_hard_as_the_lines_joints_where_the_map_saw_nothing_is_a_defect() -> None:
     det = vigilant_detector()
     det = Detector(Quiet(), det.features, decision=det.decision)
     joints = [(50.0, 2.0), (100.0, 2.0), (150.0, 2.0), (200.0, 2.0)]
@@ -598,8 +598,14 @@ def test_an_impact_as_hard_as_the_lines_joints_where_the_map_saw_nothing_is_a_br
         det.detect(x, FS, position=odo, track_map=few)
     assert all(s.n == 3 for s in tm.sites) and len(tm.sites) == 4
 
-    def called(impacts: list[tuple[float, float]], m: TrackMap | None) -> list[tuple[str, float]]:
+    def called(
+        impacts: list[tuple[float, float]], m: TrackMap | None, short: float = 0.0
+    ) -> list[tuple[str, float]]:
+        """The alarms of a run with ``impacts`` besides the joints, and a short impact of
+        amplitude ``short`` at 250 m (one sample up, one down: its energy in the finest scale)."""
         x, odo = line(joints + impacts, seed=7)
+        k = round(250.0 / SPEED * FS)
+        x[k : k + 2] += short * np.array([1.0, -1.0])
         copy = None if m is None else TrackMap.from_dict(m.to_dict())
         events = alarms(det.detect(x, FS, position=odo, track_map=copy))
         return [(e.kind, round(e.position_m)) for e in events]
@@ -619,6 +625,11 @@ def test_an_impact_as_hard_as_the_lines_joints_where_the_map_saw_nothing_is_a_br
     assert alarms(det.detect(x, FS, position=odo, track_map=bare)) == []
     # A wheel flat strikes that hard once a turn (2.9 m) wherever the car is: set aside.
     assert called([(300.0 + 2.9 * k, 3.0) for k in range(6)], tm) == []
+    # A short impact as hard as a joint's on the finest scale, weaker on the coarser ones (a
+    # crack or a squat): a crack. Weaker than a joint's there too: nothing.
+    assert called([], None, short=3.0) == []
+    assert called([], tm, short=3.0) == [("crack", 250)]
+    assert called([], tm, short=1.0) == []
 
 
 def test_a_defect_site_is_judged_vigilantly_on_every_later_run() -> None:

@@ -17,6 +17,18 @@ as before. At a defect site every candidate is the defect seen again: it is repo
 least the site's kind (a crack found once and struck more softly on the next run is still that
 crack), with the network's probability of that kind as its score.
 
+Struck like a feature: at a vigilant place, a candidate that strikes at least as hard on every
+scale as the line's typical site at its speed (:meth:`RunMemory.typical`: the median fit of
+the map's established benign sites, its joints, frogs and switches) is called a break, and one
+that strikes that hard on the finest scale alone a crack, whatever the network says. A rail
+that has parted strikes the wheel as a joint does (a gap, a dip, the far end's impact), and the
+network was trained to let joints pass; a crack or a squat is one short impact whose energy
+stays in the fine scales, where the irregularities of plain track are weakest. The map knows
+where the line's joints are and how hard they strike, and a joint does not appear overnight.
+The reference is the line's own sites, read by the same sensor: neither the sensor's gain nor
+the vehicle's response sets it, and the run's noise raises it (3 noise sigmas per scale, as in
+:meth:`Site.compare`).
+
 Wheel flats: a flat strikes the rail once a wheel turn wherever the car is, so the map cannot
 learn it and every strike lands where it has seen nothing. A vigilant call is therefore
 decided only once the run is :data:`FLAT_REACH_M` past it, and set aside (the default point's
@@ -245,19 +257,21 @@ class RunMemory:
             return None
         return np.asarray(np.median(a + b * math.log10(speed / REF_SPEED), axis=0))
 
-    def _struck_like_a_feature(self, i: int) -> bool:
-        """Whether candidate ``i`` strikes at least as hard as the line's typical site at its
-        speed on every scale (:meth:`typical`, raised to what the run's noise alone reaches
-        there)."""
+    def _struck(self, i: int) -> str:
+        """How hard candidate ``i`` strikes against the line's typical site at its speed
+        (:meth:`typical`, raised to what the run's noise alone reaches there): "break" at least
+        as hard on every scale, "crack" on the finest scale only (a short impact whose energy
+        stays in the fine scales), else "none"."""
         if not 0 <= i < len(self._peaks):
-            return False
+            return "none"
         peaks, speed, noise = self._signature(i)
         want = self.typical(speed)
         if want is None or want.size != peaks.size:
-            return False
+            return "none"
         if noise is not None and noise.size == peaks.size:
             want = np.log10(10.0**want + NOISE_PEAK * 10.0**noise)
-        return bool(np.all(peaks >= want))
+        hard = peaks >= want
+        return "break" if bool(np.all(hard)) else "crack" if bool(hard[0]) else "none"
 
     def span(self, position_m: float) -> None:
         """An odometer position (m) the run reached (the block ends)."""
@@ -327,8 +341,10 @@ class RunMemory:
                 score = self._probability(y, kv)
         elif not self._vigilant_at(self._place(e)):
             return e, False
-        elif kv != "break" and self._struck_like_a_feature(self._by_start.get(e.candidate, -1)):
-            kv, score = "break", self._probability(y, "break")
+        elif kv != "break":
+            struck = self._struck(self._by_start.get(e.candidate, -1))
+            if CLASSES.index(struck) > CLASSES.index(kv):
+                kv, score = struck, self._probability(y, struck)
         if CLASSES.index(kv) <= CLASSES.index(e.kind):  # none < crack < break
             return e, False
         return dataclasses.replace(e, kind=kv, score=score), site is None or not site.is_defect
