@@ -429,7 +429,11 @@ def test_route_inspection_marks_false_alarms_and_keeps_the_defects_found() -> No
     routes._inspect(tm, run, events)
     assert [s.chainage_m for s in tm.defects()] == [53.4]
     frog = tm.near(137.5)
-    assert frog is not None and (frog.kind, frog.marked_known) == ("frog", True)
+    assert frog is not None and (frog.kind, frog.source, frog.marked_known) == (
+        "frog",
+        "asset",
+        True,
+    )
     assert tm.near(299.0) is None
 
 

@@ -303,6 +303,11 @@ def _nearest(sites: Iterable[Site], position_m: float, benign: bool = False) -> 
     return best
 
 
+def _source_of(was: str) -> str:
+    """The source a defect site goes back to when cleared: an asset kind's, else learned."""
+    return "asset" if was and was != "feature" else "learned"
+
+
 def _u(speed: float) -> float:
     """log10(speed / REF_SPEED), 0 where the speed is unknown or not positive."""
     return math.log10(speed / REF_SPEED) if math.isfinite(speed) and speed > 0.1 else 0.0
@@ -519,8 +524,8 @@ class TrackMap:
         if s is None:
             s = Site(float(position_m), rail, kind, "learned")
             self._insert(s)
-        if s.is_defect:
-            s.kind, s.source, s.was = s.was or kind, "learned", ""
+        if s.is_defect:  # the feature it was (an asset stays one), else what the person says
+            s.kind, s.source, s.was = s.was or kind, _source_of(s.was), ""
         s.marked_known = True
         self._edits += 1
         return s
@@ -533,7 +538,7 @@ class TrackMap:
         if s is None or not s.is_defect:
             return None
         if s.was:
-            s.kind, s.source, s.was = s.was, "asset" if s.was != "feature" else "learned", ""
+            s.kind, s.source, s.was = s.was, _source_of(s.was), ""
             s.n, s.su, s.suu, s.sy, s.suy, s.syy = 0, 0.0, 0.0, [], [], []
             s.runs_seen = s.runs_passed = 0
         else:
