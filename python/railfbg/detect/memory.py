@@ -25,9 +25,9 @@ that has parted strikes the wheel as a joint does (a gap, a dip, the far end's i
 network was trained to let joints pass; a crack or a squat is one short impact whose energy
 stays in the fine scales, where the irregularities of plain track are weakest. The map knows
 where the line's joints are and how hard they strike, and a joint does not appear overnight.
-The reference is the line's own sites, read by the same sensor: neither the sensor's gain nor
-the vehicle's response sets it, and the run's noise raises it (3 noise sigmas per scale, as in
-:meth:`Site.compare`).
+The reference is the line's own sites as the sensors that taught the map read them (a car's
+gain error counts only as far as it differs from theirs), and the run's noise raises it (3
+noise sigmas per scale, as in :meth:`Site.compare`).
 
 Wheel flats: a flat strikes the rail once a wheel turn wherever the car is, so the map cannot
 learn it and every strike lands where it has seen nothing. A vigilant call is therefore
