@@ -52,11 +52,11 @@ from railfbg.detect.config import FeatureConfig
 from railfbg.detect.events import Event
 from railfbg.detect.trackmap import (
     MIN_RUNS_FOR_CHANGE,
-    NOISE_PEAK,
     REF_SPEED,
     Observation,
     Site,
     TrackMap,
+    above_noise,
     peaks_of,
     same_rail,
 )
@@ -268,9 +268,7 @@ class RunMemory:
         want = self.typical(speed)
         if want is None or want.size != peaks.size:
             return "none"
-        if noise is not None and noise.size == peaks.size:
-            want = np.log10(10.0**want + NOISE_PEAK * 10.0**noise)
-        hard = peaks >= want
+        hard = peaks >= above_noise(want, noise)
         return "break" if bool(np.all(hard)) else "crack" if bool(hard[0]) else "none"
 
     def span(self, position_m: float) -> None:

@@ -233,9 +233,7 @@ class Site:
         run than the site's history neither makes a change nor an unlike signature."""
         if self.n == 0 or len(self.sy) != peaks.size:
             return "like"
-        want = self.expected(speed)
-        if noise is not None and noise.size == peaks.size:
-            want = np.log10(10.0**want + NOISE_PEAK * 10.0**noise)
+        want = above_noise(self.expected(speed), noise)
         wide = self.spread(speed, predictive=True)
         grown = np.any(peaks - (want + wide) > math.log10(CHANGE_FACTOR))
         if grown and self.runs_seen >= MIN_RUNS_FOR_CHANGE:
@@ -301,6 +299,15 @@ def _nearest(sites: Iterable[Site], position_m: float, benign: bool = False) -> 
         ):
             best = s
     return best
+
+
+def above_noise(want: FloatArray, noise: FloatArray | None) -> FloatArray:
+    """Per scale log10 peaks ``want`` (g) raised to at least what the run's noise alone reaches
+    there (:data:`NOISE_PEAK` sigmas of the log10 noise sigma ``noise``; unchanged where the
+    noise is not known for every scale)."""
+    if noise is None or noise.size != want.size:
+        return want
+    return np.asarray(np.log10(10.0**want + NOISE_PEAK * 10.0**noise))
 
 
 def _source_of(was: str) -> str:

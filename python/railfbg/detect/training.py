@@ -293,13 +293,14 @@ def _vigilant_point(
     split = cfg.vigilant_spike_free and bool(spiky.any()) and not bool(spiky.all())
     quiet = cal.select_mask(~spiky) if split else cal
     rows = ~spiky[cal.run] if split else np.ones(cal.run.size, dtype=bool)
-    point, reached = choose_point(pc[rows], zones(quiet), cfg.vigilant_budget)
+    zq = zones(quiet)
+    point, reached = choose_point(pc[rows], zq, cfg.vigilant_budget)
     point = OperatingPoint(
         break_min=min(point.break_min, default.break_min),
         crack_min=min(point.crack_min, default.crack_min),
     )
     reached["sensors"] = "without spikes" if split else "all"
-    reached["plain_per_100km"] = round(plain_rate(pc[rows], zones(quiet), point), 2)
+    reached["plain_per_100km"] = round(plain_rate(pc[rows], zq, point), 2)
     if split:
         loud = cal.select_mask(spiky)
         reached["spiky_plain_per_100km"] = round(plain_rate(pc[~rows], zones(loud), point), 2)
