@@ -630,10 +630,26 @@ def test_an_impact_as_hard_as_the_lines_joints_where_the_map_saw_nothing_is_a_de
     # A wheel flat strikes that hard once a turn (2.9 m) wherever the car is: set aside.
     assert called([(300.0 + 2.9 * k, 3.0) for k in range(6)], tm) == []
     # A short impact as hard as a joint's on the finest scale, weaker on the coarser ones (a
-    # crack or a squat): a crack. Weaker than a joint's there too: nothing.
-    assert called([], None, short=3.0) == []
-    assert called([], tm, short=3.0) == [("crack", 250)]
+    # crack or a squat): a crack. Half as hard there: nothing.
+    assert called([], None, short=2.0) == []
+    assert called([], tm, short=2.0) == [("crack", 250)]
     assert called([], tm, short=1.0) == []
+
+
+def test_struck_as_weighs_the_scales_together_for_a_break_and_the_fine_ones_for_a_crack() -> None:
+    from railfbg.detect.memory import CRACK_MARGIN, CRACK_TILT, struck_as
+
+    # Harder than the typical site on most scales, softer on the finest: as hard overall.
+    assert struck_as([-0.1, 0.1, 0.2, 0.1]) == "break"
+    assert struck_as([0.375, -0.125, -0.125, -0.125]) == "break"  # mean exactly 0
+    assert struck_as([0.375, -0.125, -0.125, -0.25]) == "crack"  # mean < 0, fine, tilted
+    # Nearly as hard on the finest scale, tilted towards it: a crack; not tilted enough, or
+    # too soft on the finest scale: nothing.
+    fine = -CRACK_MARGIN + 0.01
+    assert struck_as([fine, -0.4, -0.5, fine - CRACK_TILT - 0.01]) == "crack"
+    assert struck_as([-0.15, -0.2, -0.3, -0.15 - CRACK_TILT + 0.05]) == "none"
+    assert struck_as([-CRACK_MARGIN - 0.05, -0.6, -0.8, -1.0]) == "none"
+    assert struck_as([-0.5, -0.5, -0.5, -0.5]) == "none"
 
 
 def test_a_defect_site_is_judged_vigilantly_on_every_later_run() -> None:

@@ -17,10 +17,11 @@ as before. At a defect site every candidate is the defect seen again: it is repo
 least the site's kind (a crack found once and struck more softly on the next run is still that
 crack), with the network's probability of that kind as its score.
 
-Struck like a feature: at a vigilant place, a candidate that strikes at least as hard on every
-scale as the line's typical site at its speed (:meth:`RunMemory.typical`: the median fit of
-the map's established benign sites, its joints, frogs and switches) is called a break, and one
-that strikes that hard on the finest scale alone a crack, whatever the network says. A rail
+Struck like a feature: at a vigilant place, a candidate that strikes at least as hard, over its
+scales, as the line's typical site at its speed (:meth:`RunMemory.typical`: the median fit of
+the map's established benign sites, its joints, frogs and switches) is called a break, and a
+short impact nearly as hard on the finest scale, its energy tilted to the fine scales against
+the typical site's, a crack, whatever the network says (:meth:`RunMemory._struck`). A rail
 that has parted strikes the wheel as a joint does (a gap, a dip, the far end's impact), and the
 network was trained to let joints pass; a crack or a squat is one short impact whose energy
 stays in the fine scales, where the irregularities of plain track are weakest. The map knows
@@ -78,6 +79,13 @@ wheelset striking it a wheelbase away) is a site of its own once seen."""
 
 TYPICAL_SITES = 3
 """Established sites the line's typical strike needs (fewer: no such reference)."""
+CRACK_MARGIN = 0.2
+"""Decades a short impact's finest scale may lie under the line's typical site's and still be
+called a crack at a vigilant place (0.63 times its peak; :meth:`RunMemory._struck`)."""
+CRACK_TILT = 0.3
+"""Decades by which a crack's finest scale must stand higher against the typical site's than
+its coarsest scale does (a factor 2: a short impact's energy stays in the fine scales; plain
+track's irregularities and a parted rail's dip reach the coarse ones)."""
 
 
 WHEEL_TURN_M = (2.2, 3.6)
@@ -102,6 +110,21 @@ def trusted(site: Site) -> bool:
     if site.quiet_before >= VIGILANT_RUNS:
         return False
     return site.runs_seen >= 1 and site.runs_seen >= 0.5 * max(site.runs_passed, 1)
+
+
+def struck_as(excess: npt.ArrayLike) -> str:
+    """What an impact is by how hard it strikes against the line's typical site: ``excess``
+    per scale, finest first, in decades (log10 of its peak over the typical site's). "break":
+    as hard overall (the mean over the scales at least 0: the geometric mean of its peaks over
+    the typical's at least 1; a parted rail strikes as a joint does, some scales more and some
+    less); "crack": a short impact, its finest scale at most :data:`CRACK_MARGIN` decades
+    under the typical's and at least :data:`CRACK_TILT` decades higher against it than its
+    coarsest scale (the energy of an impact that stays in the fine scales); else "none"."""
+    e = np.asarray(excess, dtype=np.float64)
+    if float(np.mean(e)) >= 0.0:
+        return "break"
+    fine, coarse = float(e[0]), float(e[-1])
+    return "crack" if fine >= -CRACK_MARGIN and fine - coarse >= CRACK_TILT else "none"
 
 
 def _flat_series(position_m: float, seen: FloatArray) -> bool:
@@ -258,18 +281,16 @@ class RunMemory:
         return np.asarray(np.median(a + b * math.log10(speed / REF_SPEED), axis=0))
 
     def _struck(self, i: int) -> str:
-        """How hard candidate ``i`` strikes against the line's typical site at its speed
-        (:meth:`typical`, raised to what the run's noise alone reaches there): "break" at least
-        as hard on every scale, "crack" on the finest scale only (a short impact whose energy
-        stays in the fine scales), else "none"."""
+        """What candidate ``i`` is by how hard it strikes against the line's typical site at
+        its speed (:meth:`typical`, raised to what the run's noise alone reaches there):
+        :func:`struck_as`; "none" without a reference."""
         if not 0 <= i < len(self._peaks):
             return "none"
         peaks, speed, noise = self._signature(i)
         want = self.typical(speed)
         if want is None or want.size != peaks.size:
             return "none"
-        hard = peaks >= above_noise(want, noise)
-        return "break" if bool(np.all(hard)) else "crack" if bool(hard[0]) else "none"
+        return struck_as(peaks - above_noise(want, noise))
 
     def span(self, position_m: float) -> None:
         """An odometer position (m) the run reached (the block ends)."""
