@@ -650,6 +650,8 @@ def test_struck_as_weighs_the_scales_together_for_a_break_and_the_fine_ones_for_
     assert struck_as([-0.15, -0.2, -0.3, -0.15 - CRACK_TILT + 0.05]) == "none"
     assert struck_as([-CRACK_MARGIN - 0.05, -0.6, -0.8, -1.0]) == "none"
     assert struck_as([-0.5, -0.5, -0.5, -0.5]) == "none"
+    assert struck_as([]) == "none"
+    assert struck_as([0.5, float("nan"), 0.5, 0.5]) == "none"
 
 
 def test_a_defect_site_is_judged_vigilantly_on_every_later_run() -> None:

@@ -119,8 +119,11 @@ def struck_as(excess: npt.ArrayLike) -> str:
     the typical's at least 1; a parted rail strikes as a joint does, some scales more and some
     less); "crack": a short impact, its finest scale at most :data:`CRACK_MARGIN` decades
     under the typical's and at least :data:`CRACK_TILT` decades higher against it than its
-    coarsest scale (the energy of an impact that stays in the fine scales); else "none"."""
-    e = np.asarray(excess, dtype=np.float64)
+    coarsest scale (the energy of an impact that stays in the fine scales); else "none" (also
+    for no scales, or a scale that is not a number)."""
+    e = np.asarray(excess, dtype=np.float64).ravel()
+    if e.size == 0 or not bool(np.all(np.isfinite(e))):
+        return "none"
     if float(np.mean(e)) >= 0.0:
         return "break"
     fine, coarse = float(e[0]), float(e[-1])
