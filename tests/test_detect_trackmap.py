@@ -411,6 +411,34 @@ def test_route_judging_counts_each_alarm_where_it_falls() -> None:
     assert row["break_recall_new"] == 1.0 and np.isnan(row["crack_recall_new"])
 
 
+def test_route_judging_splits_new_defects_by_the_cars_load() -> None:
+    import dataclasses
+
+    from railfbg.detect import routes
+
+    fs, n = 1000.0, 20001
+    truth = np.linspace(0.0, 400.0, n)
+    loaded = routes.Run(np.zeros(n), truth, truth, fs, ((53.0, "break"),), 20.0, 30.0, 0, 0)
+    both = ((53.0, "break"), (304.0, "break"), (171.0, "crack"))
+    empty = dataclasses.replace(loaded, defects=both, loaded=False)
+    tally, seen = routes.Tally(), {}
+    routes.judge(loaded, [Event(53.0 / 20.0, 53.0, "break", 0.9)], seen, 0, tally)
+    # The empty car's run: the break at 53 m is not new any more; the one at 304 m is, and is
+    # missed; the crack is new and found.
+    routes.judge(empty, [Event(171.0 / 20.0, 171.0, "crack", 0.9)], seen, 1, tally)
+    assert tally.new == {"break": [1, 2], "crack": [1, 1]}
+    assert tally.new_empty == {"break": [0, 1], "crack": [1, 1]}
+    assert tally.again["break"] == [0, 1]
+    row = tally.row()
+    assert (row["break_recall_new_loaded"], row["break_recall_new_empty"]) == (1.0, 0.0)
+    assert np.isnan(row["crack_recall_new_loaded"]) and row["crack_recall_new_empty"] == 1.0
+    assert row["breaks_new_empty"] == 1.0
+    total = routes.Tally()
+    total.add(tally)
+    total.add(tally)
+    assert total.new_empty == {"break": [0, 2], "crack": [2, 2]}
+
+
 def test_route_inspection_marks_false_alarms_and_keeps_the_defects_found() -> None:
     from railfbg.detect import routes
 
@@ -636,19 +664,23 @@ def test_an_impact_as_hard_as_the_lines_joints_where_the_map_saw_nothing_is_a_de
     assert called([], tm, short=1.0) == []
 
 
-def test_struck_as_weighs_the_scales_together_for_a_break_and_the_fine_ones_for_a_crack() -> None:
-    from railfbg.detect.memory import CRACK_MARGIN, CRACK_TILT, struck_as
+def test_struck_as_weighs_the_scales_together_for_a_break_and_the_fine_ones_for_an_impact() -> None:
+    from railfbg.detect.memory import CRACK_TILT, IMPACT_MARGIN, struck_as
 
     # Harder than the typical site on most scales, softer on the finest: as hard overall.
     assert struck_as([-0.1, 0.1, 0.2, 0.1]) == "break"
     assert struck_as([0.375, -0.125, -0.125, -0.125]) == "break"  # mean exactly 0
     assert struck_as([0.375, -0.125, -0.125, -0.25]) == "crack"  # mean < 0, fine, tilted
-    # Nearly as hard on the finest scale, tilted towards it: a crack; not tilted enough, or
-    # too soft on the finest scale: nothing.
-    fine = -CRACK_MARGIN + 0.01
+    # Nearly as hard on the finest scale, its energy tilted to it: a crack.
+    fine = -IMPACT_MARGIN + 0.01
     assert struck_as([fine, -0.4, -0.5, fine - CRACK_TILT - 0.01]) == "crack"
-    assert struck_as([-0.15, -0.2, -0.3, -0.15 - CRACK_TILT + 0.05]) == "none"
-    assert struck_as([-CRACK_MARGIN - 0.05, -0.6, -0.8, -1.0]) == "none"
+    assert struck_as([fine, -0.4, -0.5, fine - CRACK_TILT]) == "crack"  # tilt exactly CRACK_TILT
+    # Nearly as hard on the finest scale and less tilted: a parted rail under a light wheel.
+    assert struck_as([-0.15, -0.2, -0.3, -0.15 - CRACK_TILT + 0.05]) == "break"
+    assert struck_as([-0.15, -0.3, -0.3, -0.15]) == "break"  # no tilt at all
+    # Tilted to the coarse scales (plain track's long waves), or too soft on the finest: nothing.
+    assert struck_as([-0.15, -0.1, -0.1, -0.14]) == "none"
+    assert struck_as([-IMPACT_MARGIN - 0.05, -0.6, -0.8, -1.0]) == "none"
     assert struck_as([-0.5, -0.5, -0.5, -0.5]) == "none"
     assert struck_as([]) == "none"
     assert struck_as([0.5, float("nan"), 0.5, 0.5]) == "none"

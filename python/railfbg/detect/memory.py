@@ -20,15 +20,17 @@ crack), with the network's probability of that kind as its score.
 Struck like a feature: at a vigilant place, a candidate that strikes at least as hard, over its
 scales, as the line's typical site at its speed (:meth:`RunMemory.typical`: the median fit of
 the map's established benign sites, its joints, frogs and switches) is called a break, and a
-short impact nearly as hard on the finest scale, its energy tilted to the fine scales against
-the typical site's, a crack, whatever the network says (:meth:`RunMemory._struck`). A rail
-that has parted strikes the wheel as a joint does (a gap, a dip, the far end's impact), and the
-network was trained to let joints pass; a crack or a squat is one short impact whose energy
-stays in the fine scales, where the irregularities of plain track are weakest. The map knows
-where the line's joints are and how hard they strike, and a joint does not appear overnight.
-The reference is the line's own sites as the sensors that taught the map read them (a car's
-gain error counts only as far as it differs from theirs), and the run's noise raises it (3
-noise sigmas per scale, as in :meth:`Site.compare`).
+short impact nearly as hard on the finest scale, not tilted to the coarse scales against the
+typical site as plain track's long waves are, a crack when its energy is tilted to the fine
+scales and a break when it is not, whatever the network says (:func:`struck_as`). A rail that
+has parted strikes the wheel as a joint does (a gap, a dip, the far end's impact), and the
+network was trained to let joints pass; under an empty car its free ends hardly sag and it
+strikes no harder than a joint; a crack or a squat is one short impact whose energy stays in
+the fine scales, where the irregularities of plain track are weakest. The map knows where the
+line's joints are and how hard they strike, and a joint does not appear overnight. The
+reference is the line's own sites as the sensors that taught the map read them (a car's gain
+error counts only as far as it differs from theirs), and the run's noise raises it (3 noise
+sigmas per scale, as in :meth:`Site.compare`).
 
 Wheel flats: a flat strikes the rail once a wheel turn wherever the car is, so the map cannot
 learn it and every strike lands where it has seen nothing. A vigilant call is therefore
@@ -79,13 +81,13 @@ wheelset striking it a wheelbase away) is a site of its own once seen."""
 
 TYPICAL_SITES = 3
 """Established sites the line's typical strike needs (fewer: no such reference)."""
-CRACK_MARGIN = 0.2
+IMPACT_MARGIN = 0.2
 """Decades a short impact's finest scale may lie under the line's typical site's and still be
-called a crack at a vigilant place (0.63 times its peak; :meth:`RunMemory._struck`)."""
+called a defect at a vigilant place (0.63 times its peak; :func:`struck_as`)."""
 CRACK_TILT = 0.3
 """Decades by which a crack's finest scale must stand higher against the typical site's than
-its coarsest scale does (a factor 2: a short impact's energy stays in the fine scales; plain
-track's irregularities and a parted rail's dip reach the coarse ones)."""
+its coarsest scale does (a factor 2: a crack's short impact keeps its energy in the fine
+scales; a parted rail's dip reaches the coarse ones; :func:`struck_as`)."""
 
 
 WHEEL_TURN_M = (2.2, 3.6)
@@ -114,20 +116,27 @@ def trusted(site: Site) -> bool:
 
 def struck_as(excess: npt.ArrayLike) -> str:
     """What an impact is by how hard it strikes against the line's typical site: ``excess``
-    per scale, finest first, in decades (log10 of its peak over the typical site's). "break":
-    as hard overall (the mean over the scales at least 0: the geometric mean of its peaks over
-    the typical's at least 1; a parted rail strikes as a joint does, some scales more and some
-    less); "crack": a short impact, its finest scale at most :data:`CRACK_MARGIN` decades
-    under the typical's and at least :data:`CRACK_TILT` decades higher against it than its
-    coarsest scale (the energy of an impact that stays in the fine scales); else "none" (also
-    for no scales, or a scale that is not a number)."""
+    per scale, finest first, in decades (log10 of its peak over the typical site's).
+
+    - "break": as hard overall (the mean over the scales at least 0: the geometric mean of its
+      peaks over the typical's at least 1; a parted rail strikes as a joint does, some scales
+      more and some less);
+    - else an *impact*: its finest scale at most :data:`IMPACT_MARGIN` decades under the
+      typical's, and standing at least as high against it as its coarsest scale does (plain
+      track's irregularities are long waves: they reach the coarse scales more than a joint
+      does). "crack" when the finest stands :data:`CRACK_TILT` decades higher than the
+      coarsest (a crack's energy stays in the fine scales), else "break": a parted rail under
+      a light wheel (an empty car) whose free ends hardly sag, struck about as hard as a joint;
+    - else "none" (also for no scales, or a scale that is not a number)."""
     e = np.asarray(excess, dtype=np.float64).ravel()
     if e.size == 0 or not bool(np.all(np.isfinite(e))):
         return "none"
     if float(np.mean(e)) >= 0.0:
         return "break"
-    fine, coarse = float(e[0]), float(e[-1])
-    return "crack" if fine >= -CRACK_MARGIN and fine - coarse >= CRACK_TILT else "none"
+    fine, tilt = float(e[0]), float(e[0] - e[-1])
+    if fine < -IMPACT_MARGIN or tilt < 0.0:
+        return "none"
+    return "crack" if tilt >= CRACK_TILT else "break"
 
 
 def _flat_series(position_m: float, seen: FloatArray) -> bool:

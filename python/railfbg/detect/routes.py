@@ -86,6 +86,8 @@ class Run:
     snr: float
     offset_m: float
     scale_error: float
+    loaded: bool = True
+    """A loaded car (False: empty, a quarter of the wheel load or less: railfbg.sim presets)."""
 
 
 def _line_items(seed: int) -> list[Any]:
@@ -167,6 +169,7 @@ def route_runs(
                 snr,
                 offset,
                 scale_err,
+                loaded,
             )
         )
         if progress is not None:
@@ -189,6 +192,11 @@ class Tally:
     plain_alarms: int = 0
     new: dict[str, list[int]] = field(default_factory=lambda: {"break": [0, 0], "crack": [0, 0]})
     """Per class [detected, passes] on the run where the defect first appears."""
+    new_empty: dict[str, list[int]] = field(
+        default_factory=lambda: {"break": [0, 0], "crack": [0, 0]}
+    )
+    """The part of :attr:`new` on runs of an empty car (a parted rail's free ends sag under the
+    wheel load: under an empty car a break strikes about as hard as a joint; docs/detection.md)."""
     again: dict[str, list[int]] = field(default_factory=lambda: {"break": [0, 0], "crack": [0, 0]})
     """The same on later runs (a defect site reported again)."""
     known_defects: int = 0
@@ -200,7 +208,12 @@ class Tally:
         self.plain_m += other.plain_m
         self.plain_alarms += other.plain_alarms
         self.known_defects += other.known_defects
-        for mine, theirs in ((self.new, other.new), (self.again, other.again)):
+        pairs = (
+            (self.new, other.new),
+            (self.new_empty, other.new_empty),
+            (self.again, other.again),
+        )
+        for mine, theirs in pairs:
             for k in mine:
                 mine[k] = [mine[k][0] + theirs[k][0], mine[k][1] + theirs[k][1]]
 
@@ -208,17 +221,25 @@ class Tally:
         def rate(d: list[int]) -> float:
             return d[0] / d[1] if d[1] else math.nan
 
+        def loaded(k: str) -> list[int]:
+            return [a - b for a, b in zip(self.new[k], self.new_empty[k], strict=True)]
+
         return {
             "alarms_per_1000_features": 1000.0 * self.feature_alarms / max(self.feature_passes, 1),
             "stray_per_100km": 100.0 * self.plain_alarms / max(self.plain_m / 1000.0, 1e-9),
             "break_recall_new": rate(self.new["break"]),
             "crack_recall_new": rate(self.new["crack"]),
+            "break_recall_new_loaded": rate(loaded("break")),
+            "break_recall_new_empty": rate(self.new_empty["break"]),
+            "crack_recall_new_loaded": rate(loaded("crack")),
+            "crack_recall_new_empty": rate(self.new_empty["crack"]),
             "break_recall_again": rate(self.again["break"]),
             "crack_recall_again": rate(self.again["crack"]),
             "known_defects": float(self.known_defects),
             "feature_passes": float(self.feature_passes),
             "plain_km": self.plain_m / 1000.0,
             "breaks_new": float(self.new["break"][1]),
+            "breaks_new_empty": float(self.new_empty["break"][1]),
             "cracks_new": float(self.new["crack"][1]),
         }
 
@@ -244,9 +265,13 @@ def judge(
         used |= near
         covered += 2 * DEFECT_RADIUS_M
         cls = "break" if kind == "break" else "crack"
-        bucket = tally.new if first_seen.setdefault(p, index) == index else tally.again
-        bucket[cls][1] += 1
-        bucket[cls][0] += int(bool(np.any(near & alarm)))
+        found = int(bool(np.any(near & alarm)))
+        buckets = [tally.again]
+        if first_seen.setdefault(p, index) == index:
+            buckets = [tally.new] if run.loaded else [tally.new, tally.new_empty]
+        for bucket in buckets:
+            bucket[cls][1] += 1
+            bucket[cls][0] += found
         tally.known_defects += int(np.sum(near & ~alarm))
     for p, _kind in FEATURES:
         if not x0 <= p <= x1:
@@ -334,18 +359,22 @@ def report(result: dict[str, dict[str, dict[str, float]]], what: str) -> str:
         "",
         f"Corpus: {what} (railfbg.detect.routes; `railfbg evaluate-routes`). Test runs: "
         f"{base['feature_passes']:.0f} feature passes, {base['plain_km']:.2f} km of plain "
-        f"track, {base['breaks_new']:.0f} new breaks and {base['cracks_new']:.0f} new cracks "
+        f"track, {base['breaks_new']:.0f} new breaks ({base['breaks_new_empty']:.0f} of them "
+        f"first passed by an empty car) and {base['cracks_new']:.0f} new cracks "
         '(on the run they appear; "again": the same defects on later runs).',
         "",
         "An alarm is a final event that is not `known`. Without a map (the detector alone): "
         f"{_fmt(base['alarms_per_1000_features'])} alarms per 1000 feature passes, "
         f"{_fmt(base['stray_per_100km'])} stray alarms per 100 km, break recall "
-        f"{_fmt(base['break_recall_new'], True)}, crack recall {_fmt(base['crack_recall_new'], True)}.",
+        f"{_fmt(base['break_recall_new'], True)} (loaded car "
+        f"{_fmt(base['break_recall_new_loaded'], True)}, empty "
+        f"{_fmt(base['break_recall_new_empty'], True)}), crack recall "
+        f"{_fmt(base['crack_recall_new'], True)}.",
         "",
         "| map | history runs | alarms / 1000 feature passes | stray / 100 km | break recall "
-        "(new) | crack recall (new) | break recall (again) | crack recall (again) | "
-        "known defects |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "(new) | new breaks: loaded / empty car | crack recall (new) | break recall (again) | "
+        "crack recall (again) | known defects |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, cells in result.items():
         if name == "none":
@@ -354,6 +383,8 @@ def report(result: dict[str, dict[str, dict[str, float]]], what: str) -> str:
             lines.append(
                 f"| {name} | {n} | {_fmt(r['alarms_per_1000_features'])} | "
                 f"{_fmt(r['stray_per_100km'])} | {_fmt(r['break_recall_new'], True)} | "
+                f"{_fmt(r['break_recall_new_loaded'], True)} / "
+                f"{_fmt(r['break_recall_new_empty'], True)} | "
                 f"{_fmt(r['crack_recall_new'], True)} | {_fmt(r['break_recall_again'], True)} | "
                 f"{_fmt(r['crack_recall_again'], True)} | {r['known_defects']:.0f} |"
             )
