@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -17,6 +18,7 @@ import pytest
 from railfbg.cli import main
 from railfbg.detect import Detector, Event, Site, TrackMap, TrackMapError
 from railfbg.detect.align import align
+from railfbg.detect.candidates import Candidate
 from railfbg.detect.config import FeatureConfig
 from railfbg.detect.trackmap import Observation
 
@@ -608,6 +610,48 @@ def test_a_new_impact_where_the_map_saw_nothing_is_judged_vigilantly() -> None:
         got += s.process(x[k : k + 997], position=odo[k : k + 997])
     got += s.flush()
     assert [(e.kind, round(e.score, 6)) for e in alarms(got)] == [("break", 0.3)]
+
+
+def test_the_recordings_edges_are_neither_judged_nor_learned_by_the_map() -> None:
+    det, tm = vigilant_detector(), TrackMap()
+    for seed in (1, 2):  # two quiet runs: the whole line is vigilant but the joint at 150 m
+        x, odo = line([(150.0, 2.0)], seed=seed)
+        det.detect(x, FS, position=odo, track_map=tm)
+    assert tm.passes_at(399.0) == 2 and tm.passes_at(1.0) == 2
+
+    def run(lo: int, hi: int) -> tuple[list[Event], list[bool], TrackMap]:
+        """A run whose samples lo..hi stand 10 m/s^2 higher: a step up and down, or, at either
+        end, a step against the quiet before the first sample or the zeros padded after the
+        last; the alarms, which candidates were cut and the map after."""
+        x, odo = line([(150.0, 2.0)], seed=7)
+        x[lo:hi] += 10.0
+        m = TrackMap.from_dict(tm.to_dict())
+        s = det.stream(FS, track_map=m)
+        cuts: list[bool] = []
+        seen = s.backend.observer
+        assert seen is not None
+
+        def observer(c: Candidate, *rest: Any) -> None:
+            cuts.append(c.cut)
+            seen(c, *rest)
+
+        s.backend.observer = observer
+        events = s.process(x, position=odo) + s.flush()
+        return alarms(events), cuts, m
+
+    # Inside the line the steps are the rail's: a new impact where the map saw nothing is
+    # called at the vigilant point, and learned.
+    got, cuts, m = run(15000, 15020)
+    assert [(e.kind, round(e.score, 6)) for e in got] == [("break", 0.3)]
+    assert abs(got[0].position_m - 300.0) < 1.0 and not any(cuts)
+    assert m.near(300.0) is not None and m.near(300.0).is_defect  # type: ignore[union-attr]
+    # At the end of the recording (and at its start) the same step is the edge's: the default
+    # point lets it pass, and the map neither calls it nor learns it.
+    n = round(400.0 / SPEED * FS)
+    for lo, hi in ((n - 20, n), (0, 20)):
+        got, cuts, m = run(lo, hi)
+        assert got == [] and cuts.count(True) == 1
+        assert [round(site.chainage_m) for site in m.sites] == [150]
 
 
 class Quiet(Graded):

@@ -13,6 +13,7 @@ delay when a front end resampled; 0 on the car, whose block times have it taken 
 
 from __future__ import annotations
 
+import dataclasses
 from collections import deque
 from collections.abc import Callable
 
@@ -219,27 +220,39 @@ class DetectorBackend:
         cascade columns: ``ScaleStream.tail``) completes the last samples held back for
         alignment; without it they are dropped (on the car, the stream simply ends)."""
         out: list[Event] = []
+        samples = self._align.emitted + self._align.pending  # the recording's, aligned
         if tail is not None:
             xs, ds = self._align.process(*tail, limit=self._align.pending)
-            out += self._decide(xs, ds)
+            out += self._decide(xs, ds, samples)
         self._align.reset()
         if self._cands is not None:
-            return out + self._classify(self._cands.flush())
+            return out + self._classify(self._cands.flush(), samples)
         segs = self._events.flush()
         if self._rows is not None:
             self._rows.emitted = 0
         return out + self._to_events(segs)
 
-    def _decide(self, xs: FloatArray, ds: FloatArray) -> list[Event]:
+    def _decide(self, xs: FloatArray, ds: FloatArray, ending_at: int | None = None) -> list[Event]:
         if self._cands is not None:
-            return self._classify(self._cands.process(ds))
+            return self._classify(self._cands.process(ds), ending_at)
         if self._rows is None:
             raise RuntimeError("a back end needs candidates or rows")
         rows = self._rows.rows(xs, ds, self._speed_of)
         return self._to_events(self._events.process(self._score(rows)))
 
-    def _classify(self, items: list[Candidate | EarlyCandidate]) -> list[Event]:
+    def _cut(self, c: Candidate, ending_at: int | None) -> Candidate:
+        """``c`` marked ``cut`` (railfbg.detect.candidates.Candidate) if its span comes within
+        the cascade's lag of the recording's first sample or of ``ending_at`` (its sample
+        count, known when it ends)."""
+        reach = self._align.lag
+        near_end = ending_at is not None and c.end > ending_at - reach
+        return dataclasses.replace(c, cut=True) if c.start < reach or near_end else c
+
+    def _classify(
+        self, items: list[Candidate | EarlyCandidate], ending_at: int | None = None
+    ) -> list[Event]:
         out: list[Event] = []
+        items = [self._cut(c, ending_at) if isinstance(c, Candidate) else c for c in items]
         cands = [c for c in items if isinstance(c, Candidate)]
         looks = [c for c in items if isinstance(c, EarlyCandidate)]
         early = {}

@@ -103,6 +103,12 @@ class Candidate:
     noise: FloatArray | None = None
     """Per scale, the running noise level (sigma, model units) over its span: what noise alone
     would have given there (a track map compares signatures above it)."""
+    cut: bool = False
+    """Its span lies within the cascade's reach of the recording's start or end, where the
+    wavelet details are partly those of the quiet before the first sample or of the zeros
+    padded after the last (a step from the signal's last value, not the rail): set by the back
+    end (railfbg.detect.backend); a track map neither learns it nor judges it (its peaks are
+    not the rail's)."""
 
 
 @dataclass(frozen=True)

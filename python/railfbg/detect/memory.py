@@ -32,6 +32,12 @@ reference is the line's own sites as the sensors that taught the map read them (
 error counts only as far as it differs from theirs), and the run's noise raises it (3 noise
 sigmas per scale, as in :meth:`Site.compare`).
 
+The recording's edges: a candidate within the cascade's reach of the recording's first or last
+sample (``Candidate.cut``) is partly the quiet before the signal or the zeros after it (a step
+from the signal's last value, not the rail). The map neither learns it nor aligns on it, no
+vigilant or struck call is made on it (the default point's call stands, as without a map), and
+at a benign site it is ``known``.
+
 Wheel flats: a flat strikes the rail once a wheel turn wherever the car is, so the map cannot
 learn it and every strike lands where it has seen nothing. A vigilant call is therefore
 decided only once the run is :data:`FLAT_REACH_M` past it, and set aside (the default point's
@@ -183,6 +189,7 @@ class RunMemory:
         self._anchors: list[float] = []  # odometer m of the candidates like a landmark nearby
         self._peaks: list[FloatArray] = []
         self._kinds: list[str] = []
+        self._cut: list[bool] = []  # cut by the recording's start or end: not the rail's
         self._speeds: list[float] = []
         self._odometer = odometer
         self._defer = defer
@@ -214,7 +221,8 @@ class RunMemory:
         the default point called it, and the network's ``outputs`` (for the vigilant point)."""
         if not math.isfinite(position_m):
             return  # no odometry: nothing to place on the map
-        if self._decision is not None and outputs is not None:
+        self._cut.append(c.cut)
+        if self._decision is not None and outputs is not None and not c.cut:
             e = Event(t, position_m, kind, 0.0, c.amplitude, candidate=c.start)
             self._outputs[c.start] = (e, np.asarray(outputs, dtype=np.float64))
         self._by_start[c.start] = len(self._odo)
@@ -224,10 +232,10 @@ class RunMemory:
             self._noise.append(None if c.noise is None else np.log10(c.noise))
         self._kinds.append(kind)
         self._speeds.append(self._speed(t))
-        if self._marks.size and self._anchors_on(position_m, kind):
+        if self._marks.size and not c.cut and self._anchors_on(position_m, kind):
             self._anchors.append(position_m)
             self.alignment = align(self._anchors[-ALIGN_WINDOW:], self._marks)
-        if kind == "none":
+        if kind == "none" and not c.cut:
             # The network saw nothing, but a known site's grown signature is still reported.
             pos = float(self.alignment.apply(position_m))
             site = self.map.near(pos, self.rail)
@@ -414,7 +422,9 @@ class RunMemory:
             known = change = False
             site = self.map.near(pos, self.rail)
             if site is not None and not site.is_defect:
-                verdict = site.compare(*self._signature(i))
+                # Cut by the recording's edge, its peaks are not the rail's: the site explains
+                # an impact there, and no change can be told.
+                verdict = "like" if self._cut[i] else site.compare(*self._signature(i))
                 change = verdict == "change" and site.runs_seen > 0
                 # A person's mark outweighs an unlike signature (another speed, another car),
                 # never a change.
@@ -446,7 +456,10 @@ class RunMemory:
         fix = self.alignment.apply
         obs = [
             Observation(float(fix(x)), p, k, self.rail, v)
-            for x, p, k, v in zip(self._odo, self._peaks, self._kinds, self._speeds, strict=True)
+            for x, p, k, v, cut in zip(
+                self._odo, self._peaks, self._kinds, self._speeds, self._cut, strict=True
+            )
+            if not cut
         ]
         span = None
         if self._span[0] <= self._span[1]:
