@@ -12,7 +12,9 @@ test runs that follow hold defects that appear one run and stay (cut rails, crac
 of starting the map, the first N history runs and then every test run, and judges the test
 runs on the true positions (from the simulation, not the odometer): an alarm (a final event not
 ``known``) within 2 m of a defect detects it, one within 3 m of a feature is a feature alarm,
-any other is a stray alarm on plain track. The map keeps learning through the test runs (a
+any other is a stray alarm on plain track. The recall of new defects is also split by the load
+of the car that first passed them (a parted rail's free ends sag in proportion to the wheel
+load: under an empty car a break strikes about as hard as a joint). The map keeps learning through the test runs (a
 defect found stays a defect site: the next run reports it again). Maps:
 
 - ``learned``: empty at the start; it learns from the runs alone, and nobody marks anything;
