@@ -644,7 +644,8 @@ def test_the_recordings_edges_are_neither_judged_nor_learned_by_the_map() -> Non
     got, cuts, m = run(15000, 15020)
     assert [(e.kind, round(e.score, 6)) for e in got] == [("break", 0.3)]
     assert abs(got[0].position_m - 300.0) < 1.0 and not any(cuts)
-    assert m.near(300.0) is not None and m.near(300.0).is_defect  # type: ignore[union-attr]
+    site = m.near(300.0)
+    assert site is not None and site.is_defect
     # At the end of the recording (and at its start) the same step is the edge's: the default
     # point lets it pass, and the map neither calls it nor learns it.
     n = round(400.0 / SPEED * FS)

@@ -14,8 +14,8 @@ runs on the true positions (from the simulation, not the odometer): an alarm (a 
 ``known``) within 2 m of a defect detects it, one within 3 m of a feature is a feature alarm,
 any other is a stray alarm on plain track. The recall of new defects is also split by the load
 of the car that first passed them (a parted rail's free ends sag in proportion to the wheel
-load: under an empty car a break strikes about as hard as a joint). The map keeps learning through the test runs (a
-defect found stays a defect site: the next run reports it again). Maps:
+load: under an empty car a break strikes about as hard as a joint). The map keeps learning
+through the test runs (a defect found stays a defect site: the next run reports it again). Maps:
 
 - ``learned``: empty at the start; it learns from the runs alone, and nobody marks anything;
 - ``assets``: starts from the line's asset register (every feature's chainage and kind);
