@@ -467,6 +467,36 @@ def test_route_inspection_marks_false_alarms_and_keeps_the_defects_found() -> No
     assert tm.near(299.0) is None
 
 
+def test_a_randomised_line_keeps_its_track_and_car_and_changes_only_the_load() -> None:
+    from railfbg.detect import routes
+    from railfbg.detect.corpus import draw_physics
+
+    # The load given replaces the drawn one and leaves every other draw as it was.
+    free = draw_physics(np.random.default_rng([7, 18]))
+    same = draw_physics(np.random.default_rng([7, 18]), load=free["tags"]["load"])
+    assert same["tags"] == free["tags"]  # the tags' load is rounded to 1e-4
+    assert same["overrides"] == pytest.approx(free["overrides"], rel=1e-4)
+    empty = routes.line_physics(7, 0.0)["overrides"]
+    full = routes.line_physics(7, 1.0)["overrides"]
+    differ = {k for k in full if full[k] != empty[k]}
+    assert differ == {"vehicle.carbody_mass", "vehicle.k1", "vehicle.c1"}
+    assert full["vehicle.carbody_mass"] - empty["vehicle.carbody_mass"] == pytest.approx(14.0e3)
+
+    runs = routes.route_runs(1, 1, 7, physics="randomised")
+    assert [r.tags["rail"] for r in runs] == [free["tags"]["rail"]] * 2
+    for r in runs:
+        lo, hi = routes.LOADED if r.loaded else routes.EMPTY
+        assert lo <= r.tags["load"] <= hi
+        assert r.tags["stiffness"] == free["tags"]["stiffness"]
+        assert routes.describe(r).startswith(free["tags"]["rail"] + " x")
+    presets = routes.route_runs(1, 1, 7)
+    assert [r.speed for r in presets] == [r.speed for r in runs]  # the same draws per run
+    assert routes.describe(presets[0]) == "presets"
+    assert not np.allclose(presets[0].accel, runs[0].accel)
+    with pytest.raises(ValueError, match="physics must be one of presets, randomised"):
+        routes.route_runs(1, 1, 7, physics="random")
+
+
 def test_evaluate_routes_cli_writes_every_map_and_history_count(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -495,6 +525,14 @@ def test_evaluate_routes_cli_writes_every_map_and_history_count(
     assert main(["evaluate-routes", "-o", str(out), "--tests", "0"]) == 2
     err = capsys.readouterr().err.strip()
     assert "--tests" in err and "\n" not in err and "Traceback" not in err
+    with pytest.raises(SystemExit) as bad:
+        main([*argv, "--physics", "random"])
+    assert bad.value.code == 2
+    # Held-out physics: the line's track and car are named in the report.
+    assert main([*argv, "--physics", "randomised", "--seed", "3"]) == 0
+    drawn = routes.describe(routes.route_runs(0, 1, 3, physics="randomised")[0])
+    named = f"randomised physics (the lines' track and car: {drawn})"
+    assert named in (out / "routes.md").read_text()
 
 
 # -- coverage and vigilance ---------------------------------------------------------------

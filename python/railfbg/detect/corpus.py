@@ -90,10 +90,12 @@ def _log_uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
     return float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
 
 
-def draw_physics(rng: np.random.Generator) -> dict[str, Any]:
+def draw_physics(rng: np.random.Generator, load: float | None = None) -> dict[str, Any]:
     """One random track and vehicle: ``{"preset", "payload", "overrides", "tags"}``. The tags
     name what held-out evaluation splits on: the rail section, the support stiffness factor
-    (geometric mean of the pad's and the ballast's), the car's load and its bogie type."""
+    (geometric mean of the pad's and the ballast's), the car's load and its bogie type.
+    ``load`` (0 empty .. 1 fully loaded) replaces the drawn load, every other draw unchanged:
+    the same track and car from the same ``rng`` state, carrying another load."""
     rail = str(rng.choice(sorted(RAIL_SECTIONS)))
     base = PRESETS["freight_loaded"]
     t, v = base.track, base.vehicle
@@ -107,7 +109,8 @@ def draw_physics(rng: np.random.Generator) -> dict[str, Any]:
         "heavy_haul": (7.0e6, 8.0e4),
         "primary": (1.6e6, 1.5e4),
     }[bogie]
-    load = float(rng.uniform(0.0, 1.0))  # 0 empty .. 1 fully loaded
+    drawn = float(rng.uniform(0.0, 1.0))  # 0 empty .. 1 fully loaded
+    load = drawn if load is None else float(load)
     carbody = 2.0e3 + load * 14.0e3  # per wheel, kg
     overrides = {
         **RAIL_SECTIONS[rail].overrides(),

@@ -8,6 +8,13 @@ applied to the positions passed to the detector). The first ``history`` runs hol
 test runs that follow hold defects that appear one run and stay (cut rails, cracks), some
 3-4 m from a joint or frog and one break at a joint (0.2 m past its gap).
 
+Physics: ``"presets"`` runs every line on the simulator's freight presets (one track, one car,
+loaded or empty), the physics the map's rules were worked out on. ``"randomised"`` draws each
+line's track and car once from the training corpus's ranges (railfbg.detect.corpus.draw_physics:
+rail section, pad and ballast stiffness and damping, sleepers, wheel radius and Hertz constant,
+bogie type and suspension, wheel and bolster masses), and each run carries a load on that car
+(a loaded car 75-100 % of full, an empty one 0-10 %): held-out physics for the map's rules.
+
 :func:`evaluate_routes` replays, for each number of history runs N (0, 1, 2, 4, 8) and each way
 of starting the map, the first N history runs and then every test run, and judges the test
 runs on the true positions (from the simulation, not the odometer): an alarm (a final event not
@@ -70,6 +77,11 @@ HISTORY_COUNTS = (0, 1, 2, 4, 8)
 MAPS = ("learned", "learned, inspected", "assets", "assets, inspected")
 SNRS = (100.0, 30.0, 10.0)
 DEFECT_RADIUS_M = 2.0
+PHYSICS = ("presets", "randomised")
+LOADED = (0.75, 1.0)
+"""A randomised line's loaded car: its load drawn in this range (fraction of full)."""
+EMPTY = (0.0, 0.1)
+"""... and an empty one's."""
 FEATURE_RADIUS_M = 3.0
 
 
@@ -90,6 +102,8 @@ class Run:
     scale_error: float
     loaded: bool = True
     """A loaded car (False: empty, a quarter of the wheel load or less: railfbg.sim presets)."""
+    tags: dict[str, Any] = field(default_factory=dict)
+    """The line's physics as drawn (railfbg.detect.corpus.draw_physics tags; empty: presets)."""
 
 
 def _line_items(seed: int) -> list[Any]:
@@ -118,15 +132,32 @@ def _defect_item(pos: float, kind: str, seed: int) -> Any:
     return TrackItem("crack", pos, depth=depth, length=length)
 
 
-def scenario(speed: float, loaded: bool, defects: Sequence[tuple[float, str]], seed: int) -> Any:
-    """The line as a simulator scenario (railfbg.sim.Scenario) for one pass."""
+def line_physics(seed: int, load: float) -> dict[str, Any]:
+    """A randomised line's track and car (drawn once from ``seed``), carrying ``load`` (0
+    empty .. 1 fully loaded): railfbg.detect.corpus.draw_physics's ``overrides`` and ``tags``."""
+    from railfbg.detect.corpus import draw_physics
+
+    return draw_physics(np.random.default_rng([seed, 18]), load=load)
+
+
+def scenario(
+    speed: float,
+    loaded: bool,
+    defects: Sequence[tuple[float, str]],
+    seed: int,
+    overrides: dict[str, float] | None = None,
+) -> Any:
+    """The line as a simulator scenario (railfbg.sim.Scenario) for one pass: on the freight
+    presets, or with ``overrides`` (:func:`line_physics`) on the loaded preset's base."""
     from railfbg.sim.scenario import Irregularity, Scenario
 
     items = _line_items(seed) + [_defect_item(pos, kind, seed) for pos, kind in defects]
     start = 2.0
+    preset = "freight_loaded" if loaded or overrides else "freight_empty"
     return Scenario(
         speed=speed,
-        preset="freight_loaded" if loaded else "freight_empty",
+        preset=preset,
+        overrides=dict(overrides or {}),
         track_length=LINE_M + 5.0,
         start_position=start,
         duration=(LINE_M - start) / speed,
@@ -141,11 +172,15 @@ def route_runs(
     tests: int = 3,
     seed: int = 0,
     progress: Callable[[int], None] | None = None,
+    physics: str = "presets",
 ) -> list[Run]:
     """Simulate the route corpus (module doc): ``history`` defect-free runs, then ``tests``
-    runs with the defects of :data:`DEFECTS` that have appeared by then."""
+    runs with the defects of :data:`DEFECTS` that have appeared by then, on ``physics`` (one
+    of :data:`PHYSICS`: the presets, or a randomised track and car per line)."""
     from railfbg.sim import simulate
 
+    if physics not in PHYSICS:
+        raise ValueError(f"physics must be one of {', '.join(PHYSICS)}, got {physics!r}")
     rng = np.random.default_rng([seed, 15])
     out = []
     for r in range(history + tests):
@@ -156,7 +191,12 @@ def route_runs(
         scale_err = float(rng.uniform(-0.003, 0.003))
         t = r - history
         defects = tuple((pos, kind) for first, pos, kind in DEFECTS if 0 <= first <= t)
-        res = simulate(scenario(speed, loaded, defects, seed))
+        overrides, tags = None, {}
+        if physics == "randomised":
+            lrng = np.random.default_rng([seed, 19, r])
+            drawn = line_physics(seed, lrng.uniform(*(LOADED if loaded else EMPTY)))
+            overrides, tags = drawn["overrides"], drawn["tags"]
+        res = simulate(scenario(speed, loaded, defects, seed, overrides))
         a = np.asarray(res.acceleration["wheel"], dtype=np.float64)
         noisy = add_noise(a - a.mean(), snr, np.random.default_rng([seed, r, 1]))
         x = np.asarray(res.x, dtype=np.float64)
@@ -172,11 +212,21 @@ def route_runs(
                 offset,
                 scale_err,
                 loaded,
+                tags,
             )
         )
         if progress is not None:
             progress(r + 1)
     return out
+
+
+def describe(run: Run) -> str:
+    """A run's physics in a few words: "presets", or the rail, support stiffness factor and
+    bogie drawn for its line."""
+    t = run.tags
+    if not t:
+        return "presets"
+    return f"{t['rail']} x{float(t['stiffness']):.2f} {t['bogie']}"
 
 
 def asset_map() -> TrackMap:

@@ -91,6 +91,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     ev.add_argument("--tests", type=int, default=3, help="test runs with defects (default 3)")
     ev.add_argument("--lines", type=int, default=3, help="lines (seeds) simulated (default 3)")
     ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument(
+        "--physics",
+        choices=("presets", "randomised"),
+        default="presets",
+        help="the freight presets (default), or each line's track and car drawn from the "
+        "training corpus's ranges (held-out physics for the map's rules)",
+    )
     ev.set_defaults(handler=_evaluate_routes)
 
 
@@ -503,21 +510,25 @@ def _evaluate_routes(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ModelFileError) as exc:
         raise CommandError(str(exc)) from None
     n = args.history + args.tests
-    lines = []
+    lines, drawn = [], []
     show = bar(n * args.lines, "runs")
     for k in range(args.lines):
 
         def step(i: int, k: int = k) -> None:
             show(k * n + i)
 
-        runs = routes.route_runs(args.history, args.tests, args.seed + k, step)
+        runs = routes.route_runs(args.history, args.tests, args.seed + k, step, args.physics)
         lines.append(routes.evaluate_routes(det, runs, args.history))
+        drawn.append(routes.describe(runs[0]))
     result = routes.combine(lines)
     args.output.mkdir(parents=True, exist_ok=True)
     (args.output / "routes.json").write_text(json.dumps(result, indent=1))
     what = (
         f"{args.lines} lines x ({args.history} history + {args.tests} test runs), seed {args.seed}"
+        f", {args.physics} physics"
     )
+    if args.physics == "randomised":
+        what += " (the lines' track and car: " + "; ".join(drawn) + ")"
     (args.output / "routes.md").write_text(routes.report(result, what))
     routes.plot(result, args.output / "routes.png")
     print((args.output / "routes.md").read_text())
