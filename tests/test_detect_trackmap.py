@@ -747,51 +747,6 @@ def test_an_impact_as_hard_as_the_lines_joints_where_the_map_saw_nothing_is_a_de
     assert called([], tm, short=1.0) == []
 
 
-def test_what_struck_a_place_on_the_lines_first_runs_is_not_struck_called_when_it_strikes_again() -> (
-    None
-):
-    det = vigilant_detector()
-    det = Detector(Quiet(), det.features, decision=det.decision)
-    joints = [(50.0, 2.0), (100.0, 2.0), (150.0, 2.0), (200.0, 2.0)]
-
-    def history(at_250: list[float]) -> TrackMap:
-        """Three runs over the joints, the k-th with an impact of amplitude at_250[k] at 250 m
-        (0: none); the network calls nothing, so the map learns every impact as a site."""
-        tm = TrackMap()
-        for seed, amp in zip((1, 2, 3), at_250, strict=True):
-            x, odo = line(joints + ([(250.0, amp)] if amp else []), seed=seed)
-            assert alarms(det.detect(x, FS, position=odo, track_map=tm)) == []
-        return tm
-
-    def called(tm: TrackMap, amp: float) -> list[tuple[str, int]]:
-        x, odo = line([*joints, (250.0, amp)], seed=7)
-        events = alarms(det.detect(x, FS, position=odo, track_map=TrackMap.from_dict(tm.to_dict())))
-        return [(e.kind, round(e.position_m)) for e in events]
-
-    # The place struck on the first run and not on the next two (the rail's own profile, struck
-    # at some speeds): seen on 1 of 3 runs, never trusted, and a vigilant place.
-    once = history([3.0, 0.0, 0.0])
-    site = once.near(250.0)
-    assert site is not None and (site.runs_seen, site.runs_passed, site.quiet_before) == (1, 3, 0)
-    assert not site.is_defect and tm_vigilant(once, 250.0)
-    # Struck like that again it is not called; struck far harder than ever there, it is.
-    assert called(once, 3.0) == []
-    assert called(once, 30.0) == [("break", 250)]
-    # A place that first struck after two quiet runs is a newcomer: what strikes there is judged
-    # as anywhere else (a defect the detector let pass when it appeared must not be excused).
-    late = history([0.0, 0.0, 1.0])
-    site = late.near(250.0)
-    assert site is not None and site.quiet_before == 2
-    assert called(late, 3.0) == [("break", 250)]
-
-
-def tm_vigilant(tm: TrackMap, pos: float) -> bool:
-    """Whether the map judges a candidate at ``pos`` at the vigilant point."""
-    from railfbg.detect.memory import RunMemory
-
-    return RunMemory(tm, FeatureConfig(kind="event"))._vigilant_at(pos)
-
-
 def test_struck_as_weighs_the_scales_together_for_a_break_and_the_fine_ones_for_an_impact() -> None:
     from railfbg.detect.memory import CRACK_TILT, IMPACT_MARGIN, struck_as
 

@@ -30,11 +30,7 @@ the fine scales, where the irregularities of plain track are weakest. The map kn
 line's joints are and how hard they strike, and a joint does not appear overnight. The
 reference is the line's own sites as the sensors that taught the map read them (a car's gain
 error counts only as far as it differs from theirs), and the run's noise raises it (3 noise
-sigmas per scale, as in :meth:`Site.compare`). What struck before is not struck-called: at a
-learned site there from the line's first runs but seen on fewer than half the runs that passed
-it (the rail's own profile, which the wheel strikes at some speeds and not at others), a
-candidate like the site's signature is left to the network (:meth:`RunMemory._struck_before`);
-a newcomer, or a candidate unlike what struck there before, is struck-called as anywhere else.
+sigmas per scale, as in :meth:`Site.compare`).
 
 The recording's edges: a candidate within the cascade's reach of the recording's first or last
 sample (``Candidate.cut``) is partly the quiet before the signal or the zeros after it (a step
@@ -316,23 +312,6 @@ class RunMemory:
             return "none"
         return struck_as(peaks - above_noise(want, noise))
 
-    def _struck_before(self, site: Site | None, i: int) -> bool:
-        """Whether candidate ``i`` strikes like what struck at ``site`` (the learned site it
-        matches, not trusted) on earlier runs: a site there from the line's first runs (not a
-        newcomer: :attr:`Site.quiet_before`) and seen on fewer than half the runs that passed
-        it, with a signature the candidate is like (:meth:`Site.compare`). That is the rail's
-        own profile, which the wheel strikes at some speeds and not at others; it is not
-        struck-called (module doc). A newcomer, a candidate unlike the site's signature, and
-        the network's calls are judged as anywhere else."""
-        return (
-            site is not None
-            and not site.is_defect
-            and site.runs_seen > 0
-            and site.quiet_before < VIGILANT_RUNS
-            and 0 <= i < len(self._peaks)
-            and site.compare(*self._signature(i)) == "like"
-        )
-
     def span(self, position_m: float) -> None:
         """An odometer position (m) the run reached (the block ends)."""
         if math.isfinite(position_m):
@@ -402,8 +381,7 @@ class RunMemory:
         elif not self._vigilant_at(self._place(e)):
             return e, False
         elif kv != "break":
-            i = self._by_start.get(e.candidate, -1)
-            struck = "none" if self._struck_before(site, i) else self._struck(i)
+            struck = self._struck(self._by_start.get(e.candidate, -1))
             if CLASSES.index(struck) > CLASSES.index(kv):
                 kv, score = struck, self._probability(y, struck)
         if CLASSES.index(kv) <= CLASSES.index(e.kind):  # none < crack < break
