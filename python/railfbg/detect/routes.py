@@ -77,12 +77,12 @@ HISTORY_COUNTS = (0, 1, 2, 4, 8)
 MAPS = ("learned", "learned, inspected", "assets", "assets, inspected")
 SNRS = (100.0, 30.0, 10.0)
 DEFECT_RADIUS_M = 2.0
+FEATURE_RADIUS_M = 3.0
 PHYSICS = ("presets", "randomised")
 LOADED = (0.75, 1.0)
 """A randomised line's loaded car: its load drawn in this range (fraction of full)."""
 EMPTY = (0.0, 0.1)
 """... and an empty one's."""
-FEATURE_RADIUS_M = 3.0
 
 
 @dataclass(frozen=True)
@@ -101,7 +101,8 @@ class Run:
     offset_m: float
     scale_error: float
     loaded: bool = True
-    """A loaded car (False: empty, a quarter of the wheel load or less: railfbg.sim presets)."""
+    """A loaded car (False: empty; on the presets a quarter of the wheel load or less, on a
+    randomised line :data:`EMPTY` of a full load)."""
     tags: dict[str, Any] = field(default_factory=dict)
     """The line's physics as drawn (railfbg.detect.corpus.draw_physics tags; empty: presets)."""
 
