@@ -135,7 +135,8 @@ def _defect_item(pos: float, kind: str, seed: int) -> Any:
 
 def line_physics(seed: int, load: float) -> dict[str, Any]:
     """A randomised line's track and car (drawn once from ``seed``), carrying ``load`` (0
-    empty .. 1 fully loaded): railfbg.detect.corpus.draw_physics's ``overrides`` and ``tags``."""
+    empty .. 1 fully loaded): what railfbg.detect.corpus.draw_physics returns (the simulator's
+    ``overrides`` and the ``tags`` naming what was drawn, among others)."""
     from railfbg.detect.corpus import draw_physics
 
     return draw_physics(np.random.default_rng([seed, 18]), load=load)
