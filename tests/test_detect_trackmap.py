@@ -506,6 +506,7 @@ def test_evaluate_routes_cli_writes_every_map_and_history_count(
     argv = ["evaluate-routes", "-o", str(out), "--history", "1", "--tests", "1", "--lines", "1"]
     assert main(argv) == 0
     assert "# Route evaluation: track memory" in capsys.readouterr().out
+    assert "; the map's struck calls: all" in (out / "routes.md").read_text()
     result = json.loads((out / "routes.json").read_text())
     assert set(result) == {"none", *routes.MAPS}
     assert all(set(result[m]) == {"0", "1"} for m in routes.MAPS)
@@ -527,6 +528,9 @@ def test_evaluate_routes_cli_writes_every_map_and_history_count(
     assert "--tests" in err and "\n" not in err and "Traceback" not in err
     with pytest.raises(SystemExit) as bad:
         main([*argv, "--physics", "random"])
+    assert bad.value.code == 2
+    with pytest.raises(SystemExit) as bad:
+        main([*argv, "--struck", "some"])
     assert bad.value.code == 2
     # Held-out physics: the line's track and car are named in the report.
     assert main([*argv, "--physics", "randomised", "--seed", "3"]) == 0
@@ -714,7 +718,10 @@ def test_an_impact_as_hard_as_the_lines_joints_where_the_map_saw_nothing_is_a_de
     assert all(s.n == 3 for s in tm.sites) and len(tm.sites) == 4
 
     def called(
-        impacts: list[tuple[float, float]], m: TrackMap | None, short: float = 0.0
+        impacts: list[tuple[float, float]],
+        m: TrackMap | None,
+        short: float = 0.0,
+        struck: str = "all",
     ) -> list[tuple[str, float]]:
         """The alarms of a run with ``impacts`` besides the joints, and a short impact of
         amplitude ``short`` at 250 m (one sample up, one down: its energy in the finest scale)."""
@@ -722,7 +729,7 @@ def test_an_impact_as_hard_as_the_lines_joints_where_the_map_saw_nothing_is_a_de
         k = round(250.0 / SPEED * FS)
         x[k : k + 2] += short * np.array([1.0, -1.0])
         copy = None if m is None else TrackMap.from_dict(m.to_dict())
-        events = alarms(det.detect(x, FS, position=odo, track_map=copy))
+        events = alarms(det.detect(x, FS, position=odo, track_map=copy, struck=struck))
         return [(e.kind, round(e.position_m)) for e in events]
 
     # 1.5 times a joint's strike at 250 m: the network calls it nothing, on its own or with a
@@ -745,6 +752,14 @@ def test_an_impact_as_hard_as_the_lines_joints_where_the_map_saw_nothing_is_a_de
     assert called([], None, short=2.0) == []
     assert called([], tm, short=2.0) == [("crack", 250)]
     assert called([], tm, short=1.0) == []
+    # The operator's choice of forms: the break form alone keeps the break and drops the
+    # crack; none at all leaves both to the network, which calls them nothing.
+    assert called([(250.0, 3.0)], tm, struck="breaks") == [("break", 250)]
+    assert called([], tm, short=2.0, struck="breaks") == []
+    assert called([(250.0, 3.0)], tm, struck="off") == []
+    assert called([], tm, short=2.0, struck="off") == []
+    with pytest.raises(ValueError, match="struck forms 'some': expected one of all, breaks, off"):
+        called([], tm, struck="some")
 
 
 def test_struck_as_weighs_the_scales_together_for_a_break_and_the_fine_ones_for_an_impact() -> None:
@@ -767,6 +782,11 @@ def test_struck_as_weighs_the_scales_together_for_a_break_and_the_fine_ones_for_
     assert struck_as([-0.5, -0.5, -0.5, -0.5]) == "none"
     assert struck_as([]) == "none"
     assert struck_as([0.5, float("nan"), 0.5, 0.5]) == "none"
+    # The break form alone, or no form at all.
+    assert struck_as([-0.1, 0.1, 0.2, 0.1], "breaks") == "break"
+    assert struck_as([-0.15, -0.3, -0.3, -0.15], "breaks") == "none"  # the impact form's break
+    assert struck_as([fine, -0.4, -0.5, fine - CRACK_TILT], "breaks") == "none"
+    assert struck_as([0.5, 0.5, 0.5, 0.5], "off") == "none"
 
 
 def test_a_defect_site_is_judged_vigilantly_on_every_later_run() -> None:

@@ -113,6 +113,9 @@ def test_track_map_table_resolves_and_defaults(tmp_path: Path) -> None:
                 'right_rail = "left"\n')  # fmt: skip
     assert cfg.track_map is not None and cfg.track_map.fetch  # a link: fetch by default
     assert (cfg.track_map.left_rail, cfg.track_map.right_rail) == ("right", "left")
+    assert cfg.track_map.struck == "all"
+    cfg = _load(tmp_path, BASE + '[track_map]\npath = "m.json"\nstruck = "breaks"\n')
+    assert cfg.track_map is not None and cfg.track_map.struck == "breaks"
 
 
 @pytest.mark.parametrize(
@@ -124,6 +127,8 @@ def test_track_map_table_resolves_and_defaults(tmp_path: Path) -> None:
         ('[track_map]\npath = "m.json"\nfetch = "yes"\n', "track_map.fetch"),
         ('[track_map]\npath = "m.json"\nfetch = true\n', "track_map.fetch: needs"),
         ("[track_map]\npath = 3\n", "track_map.path"),
+        ('[track_map]\npath = "m.json"\nstruck = "some"\n', "track_map.struck: 'some'"),
+        ('[track_map]\npath = "m.json"\nstruck = 1\n', "track_map.struck: 1"),
     ],
 )
 def test_track_map_errors_name_the_field(tmp_path: Path, table: str, message: str) -> None:

@@ -136,12 +136,13 @@ class Detector:
         early: bool = False,
         track_map: TrackMap | None = None,
         rail: str = "",
+        struck: str = "all",
     ) -> DetectorStream:
         """An incremental detector for blocks of acceleration sampled at ``fs`` Hz; with
         ``early`` (and an early network), also early break events (see :class:`Event`). With
         ``track_map``, the stream is one run against it (see :meth:`detect`); ``flush`` ends
         the run and updates the map."""
-        return DetectorStream(self, fs, early, track_map, rail)
+        return DetectorStream(self, fs, early, track_map, rail, struck=struck)
 
     def detect(
         self,
@@ -152,6 +153,7 @@ class Detector:
         track_map: TrackMap | None = None,
         early: bool = False,
         rail: str = "",
+        struck: str = "all",
     ) -> list[Event]:
         """Events in vertical axle-box acceleration (m/s^2) sampled at ``fs`` Hz (with
         ``early``, the early break events too: see :meth:`stream`).
@@ -165,9 +167,10 @@ class Detector:
         (events report the corrected position), ``Event.known``/``change`` are set from the
         map as it was before the run, and then the map learns every candidate of the run
         (railfbg.detect.memory). With a map, every event is judged on the whole run's alignment
-        (a stream judges each as it comes, on the alignment so far). Without a map, nothing of
-        this runs."""
-        s = DetectorStream(self, fs, early, track_map, rail, defer=True)
+        (a stream judges each as it comes, on the alignment so far). ``struck``: which of the
+        map's struck-like-a-feature calls are made (railfbg.detect.memory.STRUCK_FORMS: "all",
+        "breaks", "off"). Without a map, nothing of this runs."""
+        s = DetectorStream(self, fs, early, track_map, rail, defer=True, struck=struck)
         return s.process(accel, speed, position) + s.flush()
 
 
@@ -205,6 +208,7 @@ class DetectorStream:
         track_map: TrackMap | None = None,
         rail: str = "",
         defer: bool = False,
+        struck: str = "all",
     ) -> None:
         fc = detector.features
         if not (np.isfinite(fs) and fs >= fc.fs):
@@ -226,6 +230,7 @@ class DetectorStream:
                 self.backend.odometry.position,
                 defer=defer,
                 decision=self.backend.decision,
+                struck=struck,
             )
             self.backend.observer = self.memory.seen
 

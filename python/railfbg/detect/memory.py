@@ -120,9 +120,18 @@ def trusted(site: Site) -> bool:
     return site.runs_seen >= 1 and site.runs_seen >= 0.5 * max(site.runs_passed, 1)
 
 
-def struck_as(excess: npt.ArrayLike) -> str:
+STRUCK_FORMS = ("all", "breaks", "off")
+"""Which struck-like-a-feature calls a run against a map makes (:func:`struck_as`): ``all``
+(as shipped: the break and impact forms), ``breaks`` (the break form alone: as hard as the
+line's typical site over the scales), ``off`` (none: the vigilant point decides alone). Each
+drops new breaks and cracks found for fewer stray alarms (docs/detection.md, *Held-out
+physics*, gives the figures); the maintenance team reading the alarms chooses."""
+
+
+def struck_as(excess: npt.ArrayLike, forms: str = "all") -> str:
     """What an impact is by how hard it strikes against the line's typical site: ``excess``
-    per scale, finest first, in decades (log10 of its peak over the typical site's).
+    per scale, finest first, in decades (log10 of its peak over the typical site's); ``forms``
+    one of :data:`STRUCK_FORMS` (the forms below that may call it).
 
     - "break": as hard overall (the mean over the scales at least 0: the geometric mean of its
       peaks over the typical's at least 1; a parted rail strikes as a joint does, some scales
@@ -134,11 +143,15 @@ def struck_as(excess: npt.ArrayLike) -> str:
       coarsest (a crack's energy stays in the fine scales), else "break": a parted rail under
       a light wheel (an empty car) whose free ends hardly sag, struck about as hard as a joint;
     - else "none" (also for no scales, or a scale that is not a number)."""
+    if forms not in STRUCK_FORMS:
+        raise ValueError(f"struck forms {forms!r}: expected one of {', '.join(STRUCK_FORMS)}")
     e = np.asarray(excess, dtype=np.float64).ravel()
-    if e.size == 0 or not bool(np.all(np.isfinite(e))):
+    if forms == "off" or e.size == 0 or not bool(np.all(np.isfinite(e))):
         return "none"
     if float(np.mean(e)) >= 0.0:
         return "break"
+    if forms == "breaks":
+        return "none"
     fine, tilt = float(e[0]), float(e[0] - e[-1])
     if fine < -IMPACT_MARGIN or tilt < 0.0:
         return "none"
@@ -167,7 +180,8 @@ class RunMemory:
     :meth:`finish` and judge them all on the whole run's alignment (``Detector.detect``, which
     has the whole run; a stream on the car judges each event as it comes, on the alignment so
     far). ``decision``: the back end's, whose vigilant point (if any) applies where the map
-    has looked and found nothing (module doc)."""
+    has looked and found nothing (module doc). ``struck``: which struck-like-a-feature calls
+    are made (:data:`STRUCK_FORMS`)."""
 
     def __init__(
         self,
@@ -177,9 +191,12 @@ class RunMemory:
         odometer: Callable[[float], float] | None = None,
         defer: bool = False,
         decision: Decision | None = None,
+        struck: str = "all",
     ) -> None:
         if features.kind != "event":
             raise ValueError("a track map needs the candidate detector (features kind 'event')")
+        struck_as([], struck)  # a one-line error for forms that do not exist
+        self.struck = struck
         self.map = track_map
         self.rail = rail
         self._set = features.candidates.features
@@ -310,7 +327,7 @@ class RunMemory:
         want = self.typical(speed)
         if want is None or want.size != peaks.size:
             return "none"
-        return struck_as(peaks - above_noise(want, noise))
+        return struck_as(peaks - above_noise(want, noise), self.struck)
 
     def span(self, position_m: float) -> None:
         """An odometer position (m) the run reached (the block ends)."""

@@ -356,9 +356,11 @@ def evaluate_routes(
     counts: Sequence[int] = HISTORY_COUNTS,
     maps: Sequence[str] = MAPS,
     progress: Callable[[str], None] | None = None,
+    struck: str = "all",
 ) -> dict[str, dict[int, Tally]]:
     """Tallies per map and number of history runs (module doc): ``runs[:history]`` are the
-    history, the rest the test runs. Also "no map" (the detector alone) under key "none"."""
+    history, the rest the test runs. Also "no map" (the detector alone) under key "none".
+    ``struck``: the map's struck-like-a-feature calls (railfbg.detect.memory.STRUCK_FORMS)."""
     tests = runs[history:]
     out: dict[str, dict[int, Tally]] = {}
     tally = Tally()
@@ -376,12 +378,16 @@ def evaluate_routes(
             tm = asset_map() if name.startswith("assets") else TrackMap()
             inspected = name.endswith(", inspected")
             for run in runs[:n]:
-                ev = det.detect(run.accel, run.fs, position=run.odometer, track_map=tm)
+                ev = det.detect(
+                    run.accel, run.fs, position=run.odometer, track_map=tm, struck=struck
+                )
                 if inspected:
                     _inspect(tm, run, ev)
             tally, seen = Tally(), {}
             for i, run in enumerate(tests):
-                ev = det.detect(run.accel, run.fs, position=run.odometer, track_map=tm)
+                ev = det.detect(
+                    run.accel, run.fs, position=run.odometer, track_map=tm, struck=struck
+                )
                 judge(run, ev, seen, i, tally)
                 if inspected:
                     _inspect(tm, run, ev)

@@ -98,6 +98,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="the freight presets (default), or each line's track and car drawn from the "
         "training corpus's ranges (held-out physics for the map's rules)",
     )
+    ev.add_argument(
+        "--struck",
+        choices=("all", "breaks", "off"),
+        default="all",
+        help="the map's struck-like-a-feature calls: all (default, as shipped), breaks (the "
+        "break form alone) or off (the vigilant point alone)",
+    )
     ev.set_defaults(handler=_evaluate_routes)
 
 
@@ -518,7 +525,7 @@ def _evaluate_routes(args: argparse.Namespace) -> int:
             show(k * n + i)
 
         runs = routes.route_runs(args.history, args.tests, args.seed + k, step, args.physics)
-        lines.append(routes.evaluate_routes(det, runs, args.history))
+        lines.append(routes.evaluate_routes(det, runs, args.history, struck=args.struck))
         drawn.append(routes.describe(runs[0]))
     result = routes.combine(lines)
     args.output.mkdir(parents=True, exist_ok=True)
@@ -529,6 +536,7 @@ def _evaluate_routes(args: argparse.Namespace) -> int:
     )
     if args.physics == "randomised":
         what += " (the lines' track and car: " + "; ".join(drawn) + ")"
+    what += f"; the map's struck calls: {args.struck}"
     (args.output / "routes.md").write_text(routes.report(result, what))
     routes.plot(result, args.output / "routes.png")
     print((args.output / "routes.md").read_text())

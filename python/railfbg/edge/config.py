@@ -39,6 +39,7 @@ Example (every table but ``[interrogator]`` and ``[alerts]`` is optional)::
     right_rail = "right"
     fetch = true                           # get the fleet's map from the wayside (default: with a link)
     checkpoint_s = 600.0                   # save and send what was learned this often while running
+    struck = "all"                         # the map's struck calls: "all", "breaks" or "off"
 
     [health]
     interval_s = 1.0
@@ -57,6 +58,7 @@ from pathlib import Path
 from typing import Any
 
 from railfbg.alerts.link import LinkConfig
+from railfbg.detect.memory import STRUCK_FORMS
 from railfbg.errors import RailfbgError
 from railfbg.vehicle.config import VehicleConfig, VehicleError, resolve_dbc
 
@@ -129,6 +131,10 @@ class TrackMapSection:
     checkpoint_s: float = 600.0
     """Stream seconds between checkpoints of a long run (the map saved, the observations so
     far sent: a crash loses at most this much learning)."""
+    struck: str = "all"
+    """Which struck-like-a-feature calls the map makes where it has looked and found nothing
+    (railfbg.detect.memory.STRUCK_FORMS): "all", "breaks" (half the stray alarms, fewer breaks
+    and no struck cracks), "off" (the network alone). docs/detection.md gives what each costs."""
 
 
 @dataclass(frozen=True)
@@ -329,6 +335,9 @@ class EdgeConfig:
             if isinstance(cp, bool) or not isinstance(cp, (int, float)) or not 1 <= cp <= 86400:
                 raise fail("track_map.checkpoint_s", f"{cp!r} must be 1..86400 s")
             rt["checkpoint_s"] = float(cp)
+            if rt.get("struck", "all") not in STRUCK_FORMS:
+                raise fail("track_map.struck", f"{rt['struck']!r}: expected one of "
+                           + ", ".join(repr(f) for f in STRUCK_FORMS))  # fmt: skip
             track_map = TrackMapSection(**rt)
 
         health = data.get("health", {})

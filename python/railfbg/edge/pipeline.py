@@ -45,7 +45,7 @@ from railfbg.alerts.schema import Alert, Excerpt
 from railfbg.detect.backend import DetectorBackend
 from railfbg.detect.detector import DEFAULT_MODEL, Detector
 from railfbg.detect.events import Event
-from railfbg.detect.memory import RunMemory, trusted
+from railfbg.detect.memory import RunMemory, struck_as, trusted
 from railfbg.detect.trackmap import Observation, TrackMap
 from railfbg.edge.engine import FeatureBlock
 
@@ -207,6 +207,7 @@ class Pipeline:
         early: bool = True,
         track_map: TrackMap | None = None,
         rails: dict[str, str] | None = None,
+        struck: str = "all",
     ) -> None:
         if not set(columns) <= set(SIDES) or not columns:
             raise ValueError(f"columns must map some of {SIDES} to engine columns: {columns}")
@@ -245,6 +246,9 @@ class Pipeline:
         """The line's sites, shared by both sides (each site carries its rail), or None."""
         self.rails = {s: (rails or {}).get(s, s) for s in self.columns}
         """The rail each side's axle box runs over ("left", "right")."""
+        struck_as([], struck)  # a one-line error for forms that do not exist
+        self.struck = struck
+        """Which struck-like-a-feature calls the map makes (railfbg.detect.memory)."""
         self.runs: list[RunRecord] = []
         """Runs ended (each :meth:`flush`) whose record the caller has not taken yet."""
         self._memory: dict[str, RunMemory] = {}
@@ -261,7 +265,8 @@ class Pipeline:
         if self.track_map is not None:
             for side, b in self._streams.items():
                 m = RunMemory(self.track_map, self.detector.features, self.rails[side],
-                              b.odometry.position, decision=b.decision)  # fmt: skip
+                              b.odometry.position, decision=b.decision,
+                              struck=self.struck)  # fmt: skip
                 b.observer = m.seen
                 self._memory[side] = m
         # Early alerts sent, by (side, candidate), until their conclusion.

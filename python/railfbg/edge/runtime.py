@@ -164,6 +164,7 @@ class Runtime:
             early=dc.early_alerts,
             track_map=self.track_map,
             rails=None if tc is None else {"left": tc.left_rail, "right": tc.right_rail},
+            struck="all" if tc is None else tc.struck,
         )
         self.publisher: Publisher | None = None
         self.engine: Engine | None = None
