@@ -407,6 +407,8 @@ def test_demo_runs_end_to_end(tmp_path: Path) -> None:
     # The progress line follows the stream's own samples: it ends at the trip's end, not past.
     at = [float(m) for m in re.findall(r"\bat +([0-9.]+) m ", r.stdout)]
     assert at and at == sorted(at) and 250.0 < at[-1] <= 300.0
+    # Not a terminal: a line of its own every 10 s, at detections and at the end; no "\r".
+    assert "\r" not in r.stdout and len(at) <= 10
     assert (tmp_path / "trip.png").stat().st_size > 10_000
     truth = json.loads((tmp_path / "truth.json").read_text())
     assert len(truth["items"]) == 7

@@ -232,30 +232,43 @@ def run_demo(
 
         th = threading.Thread(target=player, name="railfbg-demo-player", daemon=True)
         th.start()
-        state = {"next": 0.0}
+        state: dict[str, Any] = {"next": 0.0, "last": None}
+        # On a terminal one status line rewritten twice a second; into a file or a pipe (a CI
+        # log) a line of its own every 10 s, at each detection and at the end, not a megabyte
+        # of carriage returns.
+        tty = sys.stdout.isatty()
 
         def on_block(block: FeatureBlock, found: list[Detection]) -> None:
             rec.add(block, rt.pipeline.columns)
             now = time.monotonic()
-            if quiet or (now < state["next"] and not found):
+            if quiet:
                 return
-            state["next"] = now + 0.5
+            if now < state["next"] and not found:
+                state["last"] = block
+                return
+            state["next"], state["last"] = now + (0.5 if tty else 10.0), None
+            status(block)
+
+        def status(block: FeatureBlock) -> None:
             eng = rt.engine.counters() if rt.engine else None
             # Where the stream is: its own samples (the block's end), not a wall clock that
             # also counts the simulator's start-up; the trip ends at its length.
             x = (block.first_sample + block.n) / rt.pipeline.fs
             n = sum(sum(s.events.values()) for s in rt.pipeline.stats.values())
             line = (
-                f"\r  t {x:5.1f} s  at {min(x * speed, length):7.1f} m  "
+                f"  t {x:5.1f} s  at {min(x * speed, length):7.1f} m  "
                 f"datagrams {eng.datagrams if eng else 0:7d}  gaps {eng.gaps if eng else 0:3d}  "
                 f"detections {n:2d}  acked {len(acked):2d}"
             )
-            sys.stdout.write(line)
+            sys.stdout.write("\r" + line if tty else line + "\n")
             sys.stdout.flush()
 
         run = rt.run(on_block=on_block, drain_s=10.0)
         th.join(timeout=30)
-        say("")
+        if state["last"] is not None:
+            status(state["last"])  # where the stream ended
+        if tty:
+            say("")  # end the status line
         if failure:
             raise DemoError(f"the simulated interrogator failed: {failure[0]}")
         time.sleep(0.5)
