@@ -133,7 +133,7 @@ class TrackMapSection:
     far sent: a crash loses at most this much learning)."""
     struck: str = "all"
     """Which struck-like-a-feature calls the map makes where it has looked and found nothing
-    (railfbg.detect.memory.STRUCK_FORMS): "all", "breaks" (half the stray alarms, fewer breaks
+    (railfbg.detect.memory.STRUCK_FORMS): "all", "breaks" (fewer stray alarms, fewer new breaks
     and no struck cracks), "off" (the network alone). docs/detection.md gives what each costs."""
 
 
