@@ -247,7 +247,7 @@ def test_table_rows_called_a_defect_are_the_detectors_events(corpus: Path) -> No
     assert tab.x.shape == (tab.label.size, cfg.features.n_features)
     assert {r["variant"] for r in tab.runs} == {0, 1} and len(tab.runs) == 2 * len(ps)
     det = train_table(tab, cfg)
-    kind, score = det.decision.classify(det.network.predict(tab.x))
+    kind, score = heldout.final_calls(det, tab)  # with the wheel-flat set-aside
     compared = 0
     for r, run in enumerate(tab.runs):
         p = ps[run["pass"]]

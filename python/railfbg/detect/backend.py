@@ -4,8 +4,10 @@ The front end (``railfbg.detect.detector.DetectorStream``: resampling to the mod
 input scale, the db3 cascade) serves offline work; on the car the engine computes exactly the same
 blocks (crates/engine) and hands them here directly, so each stage runs once. What happens here:
 the cascade's raw columns are lined up with the signal (:class:`ScaleAligner`), then either the
-candidate stage and its networks (``kind="event"``) or the paper's per-sample rows, network and
-hysteresis (``kind="paper"``), and every event is stamped with time and odometry.
+candidate stage and its networks (``kind="event"``: a defect call that ends a wheel flat's
+series of strikes one turn apart is set aside, railfbg.detect.flats) or the paper's per-sample
+rows, network and hysteresis (``kind="paper"``), and every event is stamped with time and
+odometry.
 
 Times are seconds from the back end's first sample minus ``delay_s`` (the resampler's group
 delay when a front end resampled; 0 on the car, whose block times have it taken out already).
@@ -25,6 +27,7 @@ from railfbg.detect.classes import Decision
 from railfbg.detect.config import FeatureConfig, Network, SpeedLookup
 from railfbg.detect.events import Event, EventRule, EventTracker, Segment, kind_of
 from railfbg.detect.features import FeatureStream, ScaleAligner, ScaleStream, paper_rows
+from railfbg.detect.flats import FlatWatch
 
 FloatArray = npt.NDArray[np.float64]
 Observer = Callable[[Candidate, str, float, float, "FloatArray | None"], None]
@@ -166,6 +169,7 @@ class DetectorBackend:
         )
         self._events = EventTracker(rule)
         self._early_sent: set[int] = set()  # candidates (first sample) with an early event
+        self._flats = FlatWatch()
         self.observer: Observer | None = None
         """Called with every closed candidate, its decision ("none", "crack", "break"), its time
         (s), odometer position (m) and the network's outputs (float64[3], None for a one-output
@@ -277,6 +281,8 @@ class DetectorBackend:
             row = final[c.start]
             if row.ndim == 1:  # one output per class: none, crack, break
                 k, p = self.decision.final(row)
+                if self._flats.strikes(self.odometry.position(self._time(c))) and k != "none":
+                    k, p = "none", self._none_score(row)  # a wheel flat's (railfbg.detect.flats)
                 self._observe(c, k, row)
                 concludes = c.start in self._early_sent
                 self._early_sent.discard(c.start)
@@ -290,9 +296,19 @@ class DetectorBackend:
                     out += self._to_events([Segment(c.start, c.end, c.impact, float(row))])
         return out
 
+    def _time(self, c: Candidate) -> float:
+        """Stream time (s) of candidate ``c``'s impact."""
+        return c.impact / self.features.fs - self.delay_s
+
+    def _none_score(self, row: FloatArray) -> float:
+        """The score of "none" for outputs ``row``: its calibrated probability, or its raw
+        output without a calibration."""
+        p = self.decision.probabilities(row)
+        return float(row[0]) if p is None else float(np.atleast_2d(p)[0, 0])
+
     def _observe(self, c: Candidate, kind: str, outputs: FloatArray | None) -> None:
         if self.observer is not None:
-            t = c.impact / self.features.fs - self.delay_s
+            t = self._time(c)
             self.observer(c, kind, t, self.odometry.position(t), outputs)
 
     def _score(self, rows: FloatArray) -> FloatArray:

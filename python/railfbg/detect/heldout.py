@@ -28,6 +28,7 @@ from railfbg.detect.calibrate import brier, finite_rows, reliability
 from railfbg.detect.classes import CLASSES
 from railfbg.detect.detector import Detector
 from railfbg.detect.evaluate import Outcome, match
+from railfbg.detect.flats import series_mask
 from railfbg.detect.table import Table
 from railfbg.detect.training import TrainConfig, train_table
 
@@ -59,7 +60,7 @@ FOLDS: tuple[Fold, ...] = (
 def outcomes(det: Detector, table: Table, radius_m: float = 3.0) -> list[Outcome]:
     """Every run of ``table`` judged with ``det``'s decisions on its candidates (final events,
     and the early ones when the detector has an early network)."""
-    kind, score = _final(det, table)
+    kind, score = final_calls(det, table)
     ekind, escore = _early(det, table)
     order = np.argsort(table.run, kind="stable")
     bounds = np.searchsorted(table.run[order], np.arange(len(table.runs) + 1))
@@ -115,10 +116,27 @@ def _variant_name(v: Mapping[str, Any]) -> str:
     return "sensor"
 
 
-def _final(det: Detector, table: Table) -> tuple[npt.NDArray[np.int64], FloatArray]:
+def final_calls(det: Detector, table: Table) -> tuple[npt.NDArray[np.int64], FloatArray]:
+    """Class indices and scores of ``det``'s final decisions on every candidate of ``table``,
+    as its back end makes them: the operating point, then the defect calls that end a wheel
+    flat's series set aside (railfbg.detect.flats; each run's candidates in the order they
+    closed)."""
     if table.x.shape[0] == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0)
-    return det.decision.classify(det.network.predict(table.x))
+    y = det.network.predict(table.x)
+    kind, score = det.decision.classify(y)
+    flat = np.zeros(kind.size, dtype=bool)
+    order = np.argsort(table.run, kind="stable")
+    bounds = np.searchsorted(table.run[order], np.arange(len(table.runs) + 1))
+    for r in range(len(table.runs)):
+        rows = order[bounds[r] : bounds[r + 1]]
+        flat[rows] = series_mask(table.position[rows])
+    aside = flat & (kind > 0)
+    if aside.any():
+        p = det.decision.probabilities(y[aside])
+        kind[aside] = 0
+        score[aside] = y[aside, 0] if p is None else p[:, 0]
+    return kind, score
 
 
 def _early(det: Detector, table: Table) -> tuple[npt.NDArray[np.int64] | None, FloatArray | None]:

@@ -59,6 +59,7 @@ from railfbg.detect.candidates import Candidate
 from railfbg.detect.classes import CLASSES, Decision
 from railfbg.detect.config import FeatureConfig
 from railfbg.detect.events import Event
+from railfbg.detect.flats import FLAT_REACH_M, in_series
 from railfbg.detect.trackmap import (
     MIN_RUNS_FOR_CHANGE,
     REF_SPEED,
@@ -94,16 +95,6 @@ CRACK_TILT = 0.3
 """Decades by which a crack's finest scale must stand higher against the typical site's than
 its coarsest scale does (a factor 2: a crack's short impact keeps its energy in the fine
 scales; a parted rail's dip reaches the coarse ones; :func:`struck_as`)."""
-
-
-WHEEL_TURN_M = (2.2, 3.6)
-"""A wheel's circumference (m): freight and passenger wheels of 0.7-1.15 m diameter."""
-FLAT_TOLERANCE_M = 0.15
-"""How far (m) from a whole turn a wheel flat's strikes may lie (the flat's length, a sample's
-travel, the odometer's scale error over two turns)."""
-FLAT_REACH_M = 2 * WHEEL_TURN_M[1] + FLAT_TOLERANCE_M
-"""How far (m) past a vigilant call the run must be before it is decided: two turns of the
-largest wheel, so that the strikes after it are seen."""
 
 
 def trusted(site: Site) -> bool:
@@ -156,21 +147,6 @@ def struck_as(excess: npt.ArrayLike, forms: str = "all") -> str:
     if fine < -IMPACT_MARGIN or tilt < 0.0:
         return "none"
     return "crack" if tilt >= CRACK_TILT else "break"
-
-
-def _flat_series(position_m: float, seen: FloatArray) -> bool:
-    """Whether the candidate at odometer ``position_m`` (m) is one of three or more of a run's
-    candidates (odometer m ``seen``) one wheel turn apart (:data:`WHEEL_TURN_M`, within
-    :data:`FLAT_TOLERANCE_M`): a wheel flat strikes the rail once a turn wherever the car is,
-    a rail defect once."""
-    d = seen - position_m
-    lo, hi = WHEEL_TURN_M
-    for step in d[(np.abs(d) >= lo) & (np.abs(d) <= hi)]:
-        ahead = np.abs(d - 2 * step) <= FLAT_TOLERANCE_M
-        behind = np.abs(d + step) <= FLAT_TOLERANCE_M
-        if ahead.any() or behind.any():
-            return True
-    return False
 
 
 class RunMemory:
@@ -367,7 +343,7 @@ class RunMemory:
         for default, called in self._pending:
             if not final and reach - called.position_m < FLAT_REACH_M:
                 keep.append((default, called))
-            elif not _flat_series(called.position_m, odo):
+            elif not in_series(called.position_m, odo):
                 out.append(called)
             elif default.kind != "none":
                 out.append(default)
