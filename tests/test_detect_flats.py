@@ -91,3 +91,5 @@ def test_the_table_judge_sets_aside_what_the_back_end_does() -> None:
     want = [e.position_m for e in det.detect(x, FS, position=odo) if e.kind != "none"]
     np.testing.assert_allclose(called, want, atol=1e-9)
     assert kind.size == 7 and called.size == 3
+    # The rows training's calibration leaves out of the alarm budget are the same ones.
+    assert tab.flat_series().tolist() == [False, False, True, True, True, True, False]

@@ -28,7 +28,6 @@ from railfbg.detect.calibrate import brier, finite_rows, reliability
 from railfbg.detect.classes import CLASSES
 from railfbg.detect.detector import Detector
 from railfbg.detect.evaluate import Outcome, match
-from railfbg.detect.flats import series_mask
 from railfbg.detect.table import Table
 from railfbg.detect.training import TrainConfig, train_table
 
@@ -125,13 +124,7 @@ def final_calls(det: Detector, table: Table) -> tuple[npt.NDArray[np.int64], Flo
         return np.zeros(0, dtype=np.int64), np.zeros(0)
     y = det.network.predict(table.x)
     kind, score = det.decision.classify(y)
-    flat = np.zeros(kind.size, dtype=bool)
-    order = np.argsort(table.run, kind="stable")
-    bounds = np.searchsorted(table.run[order], np.arange(len(table.runs) + 1))
-    for r in range(len(table.runs)):
-        rows = order[bounds[r] : bounds[r + 1]]
-        flat[rows] = series_mask(table.position[rows])
-    aside = flat & (kind > 0)
+    aside = table.flat_series() & (kind > 0)
     if aside.any():
         p = det.decision.probabilities(y[aside])
         kind[aside] = 0

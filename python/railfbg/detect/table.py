@@ -33,6 +33,7 @@ from railfbg.detect.config import FeatureConfig
 from railfbg.detect.corpus import Pass, read_passes
 from railfbg.detect.dataset import SensorNoise, add_sensor_noise, targets
 from railfbg.detect.features import ScaleStream
+from railfbg.detect.flats import series_mask
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -98,6 +99,18 @@ class Table:
             [r for r, m in zip(self.runs, mask, strict=True) if m],
             dict(self.meta),
         )
+
+    def flat_series(self) -> npt.NDArray[np.bool_]:
+        """bool[n]: the rows that end a wheel flat's series of strikes behind them, as the
+        back end finds them (railfbg.detect.flats; each run's candidates in the order they
+        closed). Their defect calls are set aside."""
+        flat = np.zeros(self.run.size, dtype=bool)
+        order = np.argsort(self.run, kind="stable")
+        bounds = np.searchsorted(self.run[order], np.arange(len(self.runs) + 1))
+        for r in range(len(self.runs)):
+            rows = order[bounds[r] : bounds[r + 1]]
+            flat[rows] = series_mask(self.position[rows])
+        return flat
 
     def save(self, path: str | Path) -> None:
         np.savez_compressed(

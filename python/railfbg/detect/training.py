@@ -309,8 +309,10 @@ def _vigilant_point(
 
 def train_table(table: Table, config: TrainConfig | None = None) -> Detector:
     """An event detector from a candidate table: both networks fitted on the passes not held
-    back, the calibrations and operating points (for ``config.budget``) on those held back.
-    Class targets are one-hot (none, crack, break)."""
+    back, the calibrations and operating points (for ``config.budget``) on those held back,
+    where the final decision's alarms are counted as the back end makes them (a wheel flat's
+    series set aside: railfbg.detect.flats; the early look does not wait for it). Class
+    targets are one-hot (none, crack, break)."""
     cfg = config or TrainConfig()
     if table.x.shape[0] == 0:
         raise ValueError("no training candidates")
@@ -347,6 +349,9 @@ def train_table(table: Table, config: TrainConfig | None = None) -> Detector:
         y = net.predict(cal.x)
         c = fit_calibration(y, cal.label)
         pc = c.probabilities(y)
+        # The rows that end a wheel flat's series are never called (the back end sets their
+        # defect calls aside): they spend none of the budget.
+        pc[cal.flat_series()] = (1.0, 0.0, 0.0)
         point, reached = choose_point(pc, z, cfg.budget)
         vigilant = None
         if cfg.vigilant_budget is not None:
