@@ -281,9 +281,11 @@ class DetectorBackend:
             row = final[c.start]
             if row.ndim == 1:  # one output per class: none, crack, break
                 k, p = self.decision.final(row)
-                if self._flats.strikes(self.odometry.position(self._time(c))) and k != "none":
-                    k, p = "none", self._none_score(row)  # a wheel flat's (railfbg.detect.flats)
-                self._observe(c, k, row)
+                t = self._time(c)
+                pos = self.odometry.position(t)
+                if self._flats.strikes(pos) and k != "none":  # a wheel flat's (flats.py)
+                    k, p = "none", float(self.decision.none_scores(row)[0])
+                self._observe(c, k, row, t, pos)
                 concludes = c.start in self._early_sent
                 self._early_sent.discard(c.start)
                 if k != "none" or concludes:
@@ -291,7 +293,9 @@ class DetectorBackend:
                     out += self._to_events([s])
             else:
                 above = float(row) >= self.rule.open_level
-                self._observe(c, kind_of(float(row), self.rule) if above else "none", None)
+                t = self._time(c)
+                k = kind_of(float(row), self.rule) if above else "none"
+                self._observe(c, k, None, t, self.odometry.position(t))
                 if above:
                     out += self._to_events([Segment(c.start, c.end, c.impact, float(row))])
         return out
@@ -300,16 +304,11 @@ class DetectorBackend:
         """Stream time (s) of candidate ``c``'s impact."""
         return c.impact / self.features.fs - self.delay_s
 
-    def _none_score(self, row: FloatArray) -> float:
-        """The score of "none" for outputs ``row``: its calibrated probability, or its raw
-        output without a calibration."""
-        p = self.decision.probabilities(row)
-        return float(row[0]) if p is None else float(np.atleast_2d(p)[0, 0])
-
-    def _observe(self, c: Candidate, kind: str, outputs: FloatArray | None) -> None:
+    def _observe(
+        self, c: Candidate, kind: str, outputs: FloatArray | None, t: float, position_m: float
+    ) -> None:
         if self.observer is not None:
-            t = self._time(c)
-            self.observer(c, kind, t, self.odometry.position(t), outputs)
+            self.observer(c, kind, t, position_m, outputs)
 
     def _score(self, rows: FloatArray) -> FloatArray:
         if rows.shape[0] == 0:

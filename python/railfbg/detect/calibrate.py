@@ -131,10 +131,7 @@ def zones(table: Table, radius_m: float = 3.0) -> Zones:
     feature_run = np.full(table.run.size, -1, dtype=np.int64)
     plain_m = 0.0
     n_feat = 0
-    order = np.argsort(table.run, kind="stable")
-    bounds = np.searchsorted(table.run[order], np.arange(len(table.runs) + 1))
-    for r, run in enumerate(table.runs):
-        rows = order[bounds[r] : bounds[r + 1]]
+    for r, (run, rows) in enumerate(zip(table.runs, table.run_rows(), strict=True)):
         pos = table.position[rows]
         covered = 0.0
         has_feature = False

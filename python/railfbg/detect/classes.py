@@ -118,6 +118,14 @@ class Decision:
         )
         return k, p[rows, k]
 
+    def none_scores(self, y: npt.ArrayLike) -> FloatArray:
+        """float64[n]: the score "none" has for outputs ``y`` float64[n, 3] (its calibrated
+        probability, or its raw output without a calibration): the score of a call set aside."""
+        ya = np.atleast_2d(np.asarray(y, dtype=np.float64))
+        p = self.probabilities(ya)
+        out: FloatArray = (ya if p is None else p)[:, 0]
+        return out
+
     def final(self, y: FloatArray, vigilant: bool = False) -> tuple[str, float]:
         """The class of one candidate's outputs ``y`` float64[3], and its score."""
         k, score = self.classify(y, vigilant)

@@ -43,12 +43,12 @@ def in_series(position_m: float, seen: npt.ArrayLike) -> bool:
     """Whether the candidate at odometer ``position_m`` (m) is one of three or more of a run's
     candidates (odometer m ``seen``, itself not among them) one wheel turn apart
     (:data:`WHEEL_TURN_M`, within :data:`FLAT_TOLERANCE_M`), in either direction."""
+    if behind_series(position_m, seen):  # it ends a series, on either side
+        return True
     d = np.asarray(seen, dtype=np.float64) - position_m
     lo, hi = WHEEL_TURN_M
-    for step in d[(np.abs(d) >= lo) & (np.abs(d) <= hi)]:
-        ahead = np.abs(d - 2 * step) <= FLAT_TOLERANCE_M
-        behind = np.abs(d + step) <= FLAT_TOLERANCE_M
-        if ahead.any() or behind.any():
+    for step in d[(np.abs(d) >= lo) & (np.abs(d) <= hi)]:  # or stands in its middle
+        if bool(np.any(np.abs(d + step) <= FLAT_TOLERANCE_M)):
             return True
     return False
 

@@ -61,12 +61,9 @@ def outcomes(det: Detector, table: Table, radius_m: float = 3.0) -> list[Outcome
     and the early ones when the detector has an early network)."""
     kind, score = final_calls(det, table)
     ekind, escore = _early(det, table)
-    order = np.argsort(table.run, kind="stable")
-    bounds = np.searchsorted(table.run[order], np.arange(len(table.runs) + 1))
     variants = table.meta.get("variants", [])
     out = []
-    for r, run in enumerate(table.runs):
-        rows = order[bounds[r] : bounds[r + 1]]
+    for run, rows in zip(table.runs, table.run_rows(), strict=True):
         v = variants[run["variant"]] if run["variant"] < len(variants) else {}
         snr = v.get("snr")
         snr_v = float("inf") if snr is None else float(snr)
@@ -126,9 +123,8 @@ def final_calls(det: Detector, table: Table) -> tuple[npt.NDArray[np.int64], Flo
     kind, score = det.decision.classify(y)
     aside = table.flat_series() & (kind > 0)
     if aside.any():
-        p = det.decision.probabilities(y[aside])
         kind[aside] = 0
-        score[aside] = y[aside, 0] if p is None else p[:, 0]
+        score[aside] = det.decision.none_scores(y[aside])
     return kind, score
 
 

@@ -271,10 +271,7 @@ def _groups(table: Table) -> dict[str, npt.NDArray[np.bool_]]:
     """Candidate masks: plain track, joints, frogs and switches, wheel flats, cracks, breaks."""
     z = zones(table)
     kind_of_row = np.array([""] * table.run.size, dtype=object)
-    order = np.argsort(table.run, kind="stable")
-    bounds = np.searchsorted(table.run[order], np.arange(len(table.runs) + 1))
-    for r, run in enumerate(table.runs):
-        rows = order[bounds[r] : bounds[r + 1]]
+    for run, rows in zip(table.runs, table.run_rows(), strict=True):
         for item in run["items"]:
             near = (table.position[rows] >= item["start"] - 3) & (
                 table.position[rows] <= item["end"] + 3

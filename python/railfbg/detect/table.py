@@ -100,15 +100,18 @@ class Table:
             dict(self.meta),
         )
 
+    def run_rows(self) -> list[IntArray]:
+        """Per run, the indices of its rows, in the order its candidates closed."""
+        order = np.argsort(self.run, kind="stable")
+        bounds = np.searchsorted(self.run[order], np.arange(len(self.runs) + 1))
+        return [order[bounds[r] : bounds[r + 1]] for r in range(len(self.runs))]
+
     def flat_series(self) -> npt.NDArray[np.bool_]:
         """bool[n]: the rows that end a wheel flat's series of strikes behind them, as the
         back end finds them (railfbg.detect.flats; each run's candidates in the order they
         closed). Their defect calls are set aside."""
         flat = np.zeros(self.run.size, dtype=bool)
-        order = np.argsort(self.run, kind="stable")
-        bounds = np.searchsorted(self.run[order], np.arange(len(self.runs) + 1))
-        for r in range(len(self.runs)):
-            rows = order[bounds[r] : bounds[r + 1]]
+        for rows in self.run_rows():
             flat[rows] = series_mask(self.position[rows])
         return flat
 
