@@ -7,6 +7,7 @@ import itertools
 import math
 
 import numpy as np
+import pytest
 import pywt
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -58,6 +59,23 @@ def test_noise_level_is_the_mad_and_a_spike_does_not_move_it() -> None:
     spiked[3000:3050] *= 50.0  # one block of a large event
     _, s2 = NoiseStream(4, cfg).process(spiked)
     np.testing.assert_allclose(s2[3049], sigma[3049], rtol=0.05)
+
+
+def test_the_finer_scales_are_floored_relative_to_the_coarsest() -> None:
+    rng = np.random.default_rng(4)
+    # Fine scales 1000 and 30 times quieter than the coarsest, one 10 times louder.
+    d = rng.normal(0.0, [0.004, 0.1, 40.0, 4.0], size=(4000, 4))
+    _, plain = NoiseStream(4, NoiseConfig()).process(d)
+    _, floored = NoiseStream(4, NoiseConfig(coarse_ratio=0.05)).process(d)
+    np.testing.assert_allclose(plain[-1], [0.004, 0.1, 40.0, 4.0], rtol=0.08)
+    # max(level, 0.05 x the coarsest's level), the coarsest itself untouched.
+    want = np.maximum(plain[-1], 0.05 * plain[-1, 3])
+    want[3] = plain[-1, 3]
+    np.testing.assert_allclose(floored[-1], want, rtol=1e-12)
+    assert floored[-1, 0] == pytest.approx(0.05 * plain[-1, 3])
+    for bad in (-0.1, 1.0, float("nan")):
+        with pytest.raises(ValueError, match="coarse_ratio"):
+            NoiseConfig(coarse_ratio=bad)
 
 
 def test_noise_level_comes_from_earlier_blocks_and_holds_nothing_back() -> None:

@@ -186,10 +186,15 @@ def test_train_evaluate_and_inspect_through_the_cli(corpus: Path, tmp_path: Path
     model = tmp_path / "m.npz"
     # A dozen passes cannot measure a false-alarm budget: uncalibrated argmax here (the
     # calibration and operating points are tested in test_detect_calibrate.py).
-    r = _cli("train", corpus, "-o", model, "--hidden", "9", "--calibration-share", "0")
+    r = _cli(
+        "train", corpus, "-o", model, "--hidden", "9", "--calibration-share", "0",
+        "--descent-epochs", "3",
+    )  # fmt: skip
     assert r.returncode == 0, r.stderr
     det = Detector.load(model)
     assert det.meta["passes"] == 12 and det.meta["rows_break"] > 0
+    assert det.meta["config"]["descent"]["epochs"] == 3
+    assert det.network.meta["descent"]["epochs"] == 3  # type: ignore[union-attr]
     info = json.loads(_cli("model-info", model).stdout)
     assert info["format"] == "railfbg.detector" and info["features"]["kind"] == "event"
     th = tmp_path / "t.json"
@@ -219,6 +224,8 @@ def test_cli_errors_name_what_is_wrong(tmp_path: Path) -> None:
     assert r.returncode == 1 and "bad.npz" in r.stderr
     r = _cli("evaluate", "--test", tmp_path, "--train", tmp_path, "-o", tmp_path, "--snr", "x")
     assert r.returncode == 2 and "--snr" in r.stderr
+    r = _cli("train", tmp_path, "-o", tmp_path / "m.npz", "--descent-epochs", "-1")
+    assert r.returncode == 2 and "--descent-epochs" in r.stderr
 
 
 def test_training_is_reproducible_from_the_seed(corpus: Path) -> None:

@@ -41,13 +41,16 @@ ZONES = ("plain", "feature", "defect")
 @dataclass(frozen=True)
 class AlarmBudget:
     """False alarms allowed per class: per 1000 track features passed and per 100 km of plain
-    track, on one axle box without a track map. The defaults split issue 14's goals (50 per
-    1000 features, 10 per 100 km) 70/30 between breaks and cracks: a missed break can derail
-    a train, a missed crack is found on the next run."""
+    track, on one axle box without a track map. The defaults split issue 14's goals 70/30
+    between breaks and cracks (a missed break can derail a train, a missed crack is found on
+    the next run): 10 per 100 km of plain track as 7 + 3, and 80 % of its 50 per 1000
+    features as 28 + 12. The fifth held in reserve is for physics the model never saw: on
+    held-out physics the end-to-end trained committees raised 11 % more feature alarms than
+    the budget they were chosen for (54.9 per 1000 at 35 + 15; docs/detection.md)."""
 
-    break_per_1000_features: float = 35.0
+    break_per_1000_features: float = 28.0
     break_per_100km: float = 7.0
-    crack_per_1000_features: float = 15.0
+    crack_per_1000_features: float = 12.0
     crack_per_100km: float = 3.0
 
 

@@ -10,6 +10,9 @@ from typing import Any
 
 import numpy as np
 
+SHIPPED_DESCENT_EPOCHS = 30
+"""The shipped model's epochs of end-to-end training per network (tools/train_default_model)."""
+
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add the detection commands to the ``railfbg`` parser."""
@@ -33,6 +36,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     h.add_argument("--hidden", type=int, default=300, help="Gaussian units (default 300)")
     h.add_argument("--members", type=int, default=5, help="networks per committee (default 5)")
     h.add_argument("--p-nearest", type=int, default=20, help="width rule (default 20)")
+    h.add_argument(
+        "--descent-epochs",
+        type=int,
+        default=SHIPPED_DESCENT_EPOCHS,
+        help=f"epochs of end-to-end training per network (default {SHIPPED_DESCENT_EPOCHS})",
+    )
     h.add_argument("--seed", type=int, default=0)
     h.add_argument("-j", "--workers", type=int, default=None, help="processes (default: cores)")
     h.set_defaults(handler=_evaluate_heldout)
@@ -99,6 +108,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     tr.add_argument("--members", type=int, default=1, help="bagged networks that vote (default 1)")
     tr.add_argument(
         "--p-nearest", type=int, default=2, help="centres in each width's rms (default 2)"
+    )
+    tr.add_argument(
+        "--descent-epochs",
+        type=int,
+        default=0,
+        help="epochs of end-to-end training of every network after its classical fit "
+        "(event features; default 0: none)",
     )
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument(
@@ -220,6 +236,7 @@ def _train(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from railfbg.detect.config import ThresholdBands
+    from railfbg.detect.rbf_descent import Descent
     from railfbg.detect.training import TrainConfig, default_features, train
     from railfbg.errors import CommandError, UsageError
     from railfbg.progress import bar
@@ -233,6 +250,8 @@ def _train(args: argparse.Namespace) -> int:
         fc = replace(fc, bands=bands)
     if not 0.0 <= args.calibration_share < 1.0:
         raise UsageError(f"--calibration-share must be in [0, 1), not {args.calibration_share}")
+    if args.descent_epochs < 0:
+        raise UsageError(f"--descent-epochs must be >= 0, not {args.descent_epochs}")
     try:
         cfg = TrainConfig(
             features=fc,
@@ -241,6 +260,7 @@ def _train(args: argparse.Namespace) -> int:
             p_nearest=args.p_nearest,
             seed=args.seed,
             calibration_share=args.calibration_share,
+            descent=Descent(epochs=args.descent_epochs),
         )
         if fc.kind == "event" and (args.table is not None or len(args.corpus) == 1):
             det = _train_cached(args, cfg)
@@ -349,8 +369,9 @@ def _evaluate_heldout(args: argparse.Namespace) -> int:
     from railfbg.detect.dataset import SensorNoise
     from railfbg.detect.detector import Detector
     from railfbg.detect.rbf import ModelFileError
+    from railfbg.detect.rbf_descent import Descent
     from railfbg.detect.training import TrainConfig, train_table
-    from railfbg.errors import CommandError
+    from railfbg.errors import CommandError, UsageError
 
     model = None
     if args.model is not None:
@@ -358,18 +379,26 @@ def _evaluate_heldout(args: argparse.Namespace) -> int:
             model = Detector.load(args.model)
         except (FileNotFoundError, ModelFileError) as exc:
             raise CommandError(str(exc)) from None
-    cfg = TrainConfig(
-        n_hidden=args.hidden, members=args.members, p_nearest=args.p_nearest, seed=args.seed
-    )
-    if model is not None:  # the folds are trained as the model was
-        c = model.meta.get("config", {})
+    try:
         cfg = TrainConfig(
-            features=model.features,
-            n_hidden=int(c.get("n_hidden", args.hidden)),
-            members=int(c.get("members", args.members)),
-            p_nearest=int(c.get("p_nearest", args.p_nearest)),
-            seed=int(c.get("seed", args.seed)),
+            n_hidden=args.hidden,
+            members=args.members,
+            p_nearest=args.p_nearest,
+            seed=args.seed,
+            descent=Descent(epochs=args.descent_epochs),
         )
+        if model is not None:  # the folds are trained as the model was
+            c = model.meta.get("config", {})
+            cfg = TrainConfig(
+                features=model.features,
+                n_hidden=int(c.get("n_hidden", args.hidden)),
+                members=int(c.get("members", args.members)),
+                p_nearest=int(c.get("p_nearest", args.p_nearest)),
+                seed=int(c.get("seed", args.seed)),
+                descent=Descent(**c.get("descent", {"epochs": 0})),
+            )
+    except (TypeError, ValueError) as exc:
+        raise UsageError(f"training configuration: {exc}") from None
     snrs = _floats(args.snr, "--snr")
     rng = np.random.default_rng([cfg.seed, 5])
     variants = [table.Variant(None), *table.white(snrs)]

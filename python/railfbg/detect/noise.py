@@ -2,7 +2,9 @@
 
 Per block of ``block`` aligned samples, each scale's median absolute deviation (/0.6745, the
 Gaussian sigma it implies; details have zero mean); the level applied to a block's samples is the
-median of the last ``history`` completed blocks' values before it, floored at ``sigma_floor``.
+median of the last ``history`` completed blocks' values before it, floored at ``sigma_floor``
+and, for every scale finer than the coarsest, at ``coarse_ratio`` times the coarsest scale's
+level (the dynamic range below the running signal the detector looks into: see NoiseConfig).
 It follows speed, payload, track quality and sensor noise without calibration, and a single
 event cannot move it (it is one block of ``history``). Only the very first block is held back
 until it is complete (its own MAD is its level: there is nothing before it); after that every
@@ -26,11 +28,21 @@ MAD_TO_SIGMA = 1.0 / 0.6745
 
 @dataclass(frozen=True)
 class NoiseConfig:
-    """``block`` (samples), ``history`` (blocks), the floor (model units)."""
+    """``block`` (samples), ``history`` (blocks), the floor (model units), the floor of the
+    finer scales relative to the coarsest."""
 
     block: int = 50
     history: int = 40
     sigma_floor: float = 1e-4
+    coarse_ratio: float = 0.0
+    """Each finer scale's level is at least this times the coarsest scale's (0: no such floor).
+    A simulated signal without sensor noise is quieter at the fine scales than any sensor
+    reads the rail: the profile's long waves carry nothing at 250-500 Hz, while a real wheel
+    on real rail always rings there (short-wave roughness, the sensor's own noise). Measured
+    against a level that small, every ripple opens a candidate, and candidates merge: on the
+    test corpus's clean passes 4.4 candidates a pass against 2.0 at SNR 100. The shipped
+    detector floors the finer scales at 10^(-30/20) = 0.0316 of the coarsest (30 dB: the
+    finest scale's noise at SNR 1000, the quietest sensor it is trained on)."""
 
     def __post_init__(self) -> None:
         for name in ("block", "history"):
@@ -39,6 +51,8 @@ class NoiseConfig:
                 raise ValueError(f"NoiseConfig.{name} must be an integer >= 1, not {v!r}")
         if not (math.isfinite(self.sigma_floor) and self.sigma_floor > 0):
             raise ValueError(f"NoiseConfig.sigma_floor must be > 0, not {self.sigma_floor}")
+        if not (math.isfinite(self.coarse_ratio) and 0.0 <= self.coarse_ratio < 1.0):
+            raise ValueError(f"NoiseConfig.coarse_ratio must be in [0, 1), not {self.coarse_ratio}")
 
 
 class NoiseStream:
@@ -90,7 +104,10 @@ class NoiseStream:
         blk = self._block[:m]
         first = not self._mads
         self._mads.append(np.median(np.abs(blk), axis=0) * MAD_TO_SIGMA)
-        self._level = np.maximum(np.median(np.array(self._mads), axis=0), self.config.sigma_floor)
+        level = np.maximum(np.median(np.array(self._mads), axis=0), self.config.sigma_floor)
+        if self.config.coarse_ratio > 0:
+            level[:-1] = np.maximum(level[:-1], self.config.coarse_ratio * level[-1])
+        self._level = level
         if first:  # the first block's samples take its own level (nothing came before)
             out_d.append(blk.copy())
             out_s.append(np.broadcast_to(self._level, blk.shape))

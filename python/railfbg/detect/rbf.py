@@ -10,6 +10,7 @@ Files are .npz with the arrays and a JSON metadata string; ``allow_pickle=False`
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import zipfile
 from dataclasses import dataclass, field
@@ -21,6 +22,7 @@ import numpy.typing as npt
 import scipy.cluster.vq
 import scipy.linalg
 
+from railfbg.detect.rbf_descent import LOGIT_GAIN, Descent, Parameters, descend
 from railfbg.errors import RailfbgError
 
 FloatArray = npt.NDArray[np.float64]
@@ -106,6 +108,7 @@ class RBFNetwork:
         centres: npt.ArrayLike | None = None,
         balance: bool = False,
         metric: str = "standard",
+        descent: Descent | None = None,
     ) -> RBFNetwork:
         """Train on inputs float64[n, d] and targets float64[n] (one output) or
         float64[n, outputs] (e.g. one column per class, one-hot).
@@ -125,6 +128,11 @@ class RBFNetwork:
         within-class variance, over the mean ratio; at least FISHER_FLOOR), so that inputs that
         separate the classes dominate the distances and the Gaussians are not spent on inputs
         that do not. The weights fold into ``std``: files and prediction are unchanged.
+
+        ``descent``: then train every parameter end to end from that fit (centres, widths,
+        output weights, one scale per input folded into ``std``) on the class-balanced softmax
+        cross-entropy (railfbg.detect.rbf_descent); the outputs become class logits. Needs
+        one-hot targets (one column per class).
         """
         xa = np.asarray(x, dtype=np.float64)
         ya = np.asarray(y, dtype=np.float64)
@@ -136,6 +144,9 @@ class RBFNetwork:
             raise ValueError("training data contain NaN or inf")
         if n_hidden < 1 or p_nearest < 1 or not ridge >= 0:
             raise ValueError("n_hidden and p_nearest must be >= 1 and ridge >= 0")
+        tune = descent is not None and descent.epochs > 0
+        if tune and (ya.ndim != 2 or ya.shape[1] < 2 or not np.all(ya.sum(1) == 1.0)):
+            raise ValueError("descent needs one-hot targets, one column per class")
         mean = xa.mean(0)
         std = xa.std(0)
         std[std == 0] = 1.0
@@ -195,6 +206,9 @@ class RBFNetwork:
         # normal equations are singular (the bias is redundant), and lstsq takes the minimum-norm
         # solution instead of failing. K is ~100, so the cost is nothing.
         net.weights = scipy.linalg.lstsq(gram + np.diag(reg), rhs)[0]
+        if tune:
+            assert descent is not None
+            net = _descended(net, z, np.argmax(ya, axis=1), row_w, descent, seed)
         net.meta = {
             "n_hidden": int(c.shape[0]),
             "p_nearest": p_nearest,
@@ -203,6 +217,9 @@ class RBFNetwork:
             "balance": balance,
             "n_train": int(xa.shape[0]),
         }
+        if tune:
+            assert descent is not None
+            net.meta["descent"] = dataclasses.asdict(descent)
         return net
 
     def arrays(self) -> dict[str, FloatArray]:
@@ -254,6 +271,33 @@ class RBFNetwork:
         """Read a file written by :meth:`save`; a corrupt or foreign file is a ModelFileError."""
         arrays, meta = load_npz(path, FORMAT, VERSION)
         return cls.from_arrays(arrays, meta, str(path))
+
+
+def _descended(
+    net: RBFNetwork,
+    z: FloatArray,
+    labels: npt.NDArray[np.int64],
+    row_w: FloatArray,
+    how: Descent,
+    seed: int,
+) -> RBFNetwork:
+    """``net`` (fitted on standardised rows ``z``) trained end to end by ``how``."""
+    w = net.weights.reshape(net.weights.shape[0], -1)
+    p = Parameters(
+        centres=net.centres.copy(),
+        log_width=np.log(net.widths),
+        weights=LOGIT_GAIN * w[:-1].copy(),
+        bias=LOGIT_GAIN * w[-1].copy(),
+        log_scale=np.zeros(z.shape[1]),
+    )
+    p = descend(p, z, labels, row_w, how, seed)
+    return RBFNetwork(
+        centres=p.centres,
+        widths=np.exp(p.log_width),
+        weights=np.vstack([p.weights, p.bias[None, :]]),
+        mean=net.mean,
+        std=net.std / np.exp(p.log_scale),
+    )
 
 
 def nearest_widths(centres: FloatArray, p: int) -> FloatArray:

@@ -38,22 +38,31 @@ from railfbg.detect.calibrate import (
     plain_rate,
     zones,
 )
+from railfbg.detect.candidates import CandidateConfig
 from railfbg.detect.classes import Decision, OperatingPoint
 from railfbg.detect.config import FeatureConfig
 from railfbg.detect.corpus import Pass
 from railfbg.detect.dataset import PAPER_SNRS, add_noise, targets
 from railfbg.detect.detector import Detector
 from railfbg.detect.events import EventRule
+from railfbg.detect.noise import NoiseConfig
 from railfbg.detect.rbf import Committee, RBFNetwork
+from railfbg.detect.rbf_descent import Descent
 from railfbg.detect.table import Table, Variant, build, training_variants, white
 
 FloatArray = npt.NDArray[np.float64]
 G = 9.80665
 
 
+SHIPPED_COARSE_RATIO = 0.0316
+"""The shipped detector's floor on the finer scales' running level, relative to the coarsest's
+(railfbg.detect.noise.NoiseConfig.coarse_ratio: 30 dB, the finest scale's noise at SNR 1000)."""
+
+
 def default_features() -> FeatureConfig:
     """The shipped detector's inputs: candidate events and their features, in g."""
-    return FeatureConfig(kind="event", input_scale=1.0 / G)
+    candidates = CandidateConfig(noise=NoiseConfig(coarse_ratio=SHIPPED_COARSE_RATIO))
+    return FeatureConfig(kind="event", input_scale=1.0 / G, candidates=candidates)
 
 
 @dataclass(frozen=True)
@@ -74,6 +83,9 @@ class TrainConfig:
     """Networks per committee (bagged RBFs that vote; 1: a single network)."""
     member_rows: int = 40_000
     """Rows each committee member is fitted on (a bootstrap resample)."""
+    descent: Descent = field(default_factory=Descent)
+    """End-to-end training of each network after its classical fit (event features;
+    railfbg.detect.rbf_descent); ``Descent()`` has no epochs: the classical fit alone."""
     response_s: float = 0.05
     lead_s: float = 0.01
     context_s: float = 0.25
@@ -249,6 +261,8 @@ def _fit(x: FloatArray, y: FloatArray, cfg: TrainConfig) -> RBFNetwork | Committ
         "balance": cfg.balance,
         "metric": cfg.metric,
     }
+    if cfg.descent.epochs > 0:
+        kw["descent"] = cfg.descent
     if cfg.members > 1:
         return Committee.fit(x, y, members=cfg.members, seed=cfg.seed, rows=cfg.member_rows, **kw)
     return RBFNetwork.fit(x, y, seed=cfg.seed, **kw)
