@@ -233,6 +233,7 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
+    import time
     from dataclasses import replace
 
     from railfbg.detect.config import ThresholdBands
@@ -252,6 +253,7 @@ def _train(args: argparse.Namespace) -> int:
         raise UsageError(f"--calibration-share must be in [0, 1), not {args.calibration_share}")
     if args.descent_epochs < 0:
         raise UsageError(f"--descent-epochs must be >= 0, not {args.descent_epochs}")
+    t0 = time.perf_counter()
     try:
         cfg = TrainConfig(
             features=fc,
@@ -273,7 +275,7 @@ def _train(args: argparse.Namespace) -> int:
     m = det.meta
     print(
         f"{args.output}: {m['rows']} rows from {m['passes']} passes "
-        f"({m['rows_crack']} crack, {m['rows_break']} break) in {m['seconds']:.0f} s"
+        f"({m['rows_crack']} crack, {m['rows_break']} break) in {time.perf_counter() - t0:.0f} s"
     )
     return 0
 
@@ -319,7 +321,7 @@ def _train_cached(args: argparse.Namespace, cfg: Any) -> Any:
     )
     det = train_table(t, cfg)
     det.meta["corpus"] = str(args.corpus[0])
-    det.meta.setdefault("seconds", 0.0)
+    det.meta.setdefault("seconds", 0.0)  # not the time taken: the file stays byte-reproducible
     return det
 
 
