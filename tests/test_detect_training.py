@@ -197,6 +197,7 @@ def test_train_evaluate_and_inspect_through_the_cli(corpus: Path, tmp_path: Path
     assert det.network.meta["descent"]["epochs"] == 3  # type: ignore[union-attr]
     info = json.loads(_cli("model-info", model).stdout)
     assert info["format"] == "railfbg.detector" and info["features"]["kind"] == "event"
+    assert info["training"]["environment"]["packages"]["numpy"] == np.__version__
     th = tmp_path / "t.json"
     r = _cli("calibrate-thresholds", corpus, "-o", th, "--snr", "30", "--edges", "0,15,150")
     assert r.returncode == 0, r.stderr

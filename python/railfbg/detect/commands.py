@@ -237,6 +237,7 @@ def _train(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from railfbg.detect.config import ThresholdBands
+    from railfbg.detect.provenance import environment
     from railfbg.detect.rbf_descent import Descent
     from railfbg.detect.training import TrainConfig, default_features, train
     from railfbg.errors import CommandError, UsageError
@@ -271,6 +272,7 @@ def _train(args: argparse.Namespace) -> int:
             det = train(passes, cfg, progress=bar(len(passes)), workers=args.workers)
     except ValueError as exc:
         raise CommandError(str(exc)) from None
+    det.meta["environment"] = environment()
     det.save(args.output)
     m = det.meta
     print(
